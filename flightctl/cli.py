@@ -1,0 +1,117 @@
+"""Command line: ``flightctl fly`` (in-process lockstep flight)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+from flightctl.controllers import CONTROLLERS
+from flightctl.trajectories import PROFILES, TRAJECTORIES
+from sim_bridge.paramfile import ParamError
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite (got {text})")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from flightctl.params import DEFAULT_GAINS_PATH
+    from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH
+
+    parser = argparse.ArgumentParser(prog="flightctl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    fly = sub.add_parser(
+        "fly",
+        help="fly the bundled plant in-process, in lockstep (no sockets, deterministic)",
+        description="Fly one trajectory on the bundled Crazyflie plant in-process and report tracking error.",
+    )
+    fly.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    fly.add_argument("--trajectory", choices=TRAJECTORIES, default="circle")
+    fly.add_argument("--profile", choices=PROFILES, default="constant", help="circle velocity profile")
+    fly.add_argument("--duration", type=_positive_float, default=None, metavar="S", help="run length (s)")
+    fly.add_argument(
+        "--start-offset", type=_finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+        help="initial position minus the trajectory start (m, world frame z up)",
+    )
+    fly.add_argument("--gains", default=str(DEFAULT_GAINS_PATH), metavar="FILE", help="gains YAML")
+    fly.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE", help="airframe YAML")
+    fly.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override one parameter of either file, e.g. motor_time_constant_s=0.072 or pd.attitude_kp=[400,400,100]",
+    )
+    fly.add_argument("--ground-z", type=_finite_float, default=None, metavar="Z", help="put a floor at this height")
+    fly.add_argument("--plot", metavar="DIR", default=None, help="write the seed 001 figures (PNG) here")
+    fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
+    return parser
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from flightctl.flight import fly, load_setup
+
+    setup = load_setup(args.airframe, args.gains, args.overrides)
+    result = fly(
+        args.controller,
+        args.trajectory,
+        setup=setup,
+        profile=args.profile,
+        duration_s=args.duration,
+        start_offset_m=tuple(args.start_offset),
+        ground_z_m=args.ground_z,
+    )
+    metrics = result.metrics()
+    rt = metrics["sim_s"] / metrics["wall_s"] if metrics["wall_s"] > 0 else math.inf
+    print(f"{args.controller} on {metrics['trajectory']}: {metrics['exit_status']} after {metrics['sim_s']:.2f} s "
+          f"(wall {metrics['wall_s']:.2f} s, {rt:.0f}x real time)")
+    print(f"  position error: RMSE {metrics['rmse_m'] * 1000:.2f} mm, max {metrics['max_err_m'] * 1000:.2f} mm, "
+          f"RMSE after 2 s {metrics['rmse_after_2s_m'] * 1000:.2f} mm, final {metrics['final_err_m'] * 1000:.2f} mm")
+    print(f"  max tilt {metrics['max_tilt_deg']:.1f} deg, mixer saturated {metrics['saturated_fraction'] * 100:.1f} % of ticks")
+    if args.plot:
+        from flightctl.figures import plot_flight
+
+        for path in plot_flight(result, args.plot):
+            print(f"  wrote {path}")
+    if args.json:
+        keys = ("controller", "trajectory", "rmse_m", "max_err_m", "rmse_after_2s_m", "final_err_m",
+                "max_tilt_deg", "saturated_fraction", "sim_s", "wall_s", "exit_status")
+        print(json.dumps({k: metrics[k] for k in keys}))
+    return 0 if result.exit_status.name == "COMPLETE" else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "fly":
+            return _cmd_fly(args)
+    except ParamError as exc:
+        print(f"flightctl: parameter error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"flightctl: {exc}", file=sys.stderr)
+        return 2
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

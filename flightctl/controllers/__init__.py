@@ -1,0 +1,49 @@
+"""Controllers: each ``update(t_s, state, reference) -> Wrench`` plus ``reset()``.
+
+:func:`make_controller` builds one by name from the airframe model and flight parameters.
+"""
+
+from __future__ import annotations
+
+from flightctl.controllers.base import Controller
+from flightctl.controllers.lqr import LQR
+from flightctl.controllers.luukkonen import LuukkonenPD
+from flightctl.controllers.pd import CascadedPD
+from typing import TYPE_CHECKING
+
+from sim_bridge.airframe import Airframe
+
+if TYPE_CHECKING:
+    from flightctl.params import FlightParams
+
+CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
+
+
+def make_controller(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
+    """Build controller ``name`` for the airframe model, with gains and rates from ``params``."""
+    rates = params.rates
+    if name == "pd":
+        return CascadedPD(
+            airframe,
+            params.pd_position,
+            params.pd_attitude,
+            tilt_max_rad=params.tilt_max_rad,
+            position_rate_hz=rates.position_hz,
+            attitude_rate_hz=rates.attitude_hz,
+        )
+    if name == "luukkonen-pd":
+        return LuukkonenPD(airframe, params.luukkonen, tilt_max_rad=params.tilt_max_rad)
+    if name == "lqr":
+        w = params.lqr
+        return LQR(
+            airframe,
+            w.q_diag,
+            w.r_diag,
+            discrete=w.discrete,
+            rate_hz=rates.attitude_hz,
+            max_position_error_m=w.max_position_error_m,
+        )
+    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+__all__ = ["CONTROLLERS", "Controller", "make_controller"]

@@ -1,0 +1,103 @@
+"""LQR on the hover linearisation (seed 000 eq. 4; seed 001's tracking form).
+
+The gain comes once, at construction, from python-control: ``lqr`` on the continuous
+``A, B`` (seed 000, CARE), or ``dlqr`` on their zero-order-hold discretisation at the
+loop rate (seed 001, DARE). On each tick::
+
+    e = x - x_ref      (12 states in seed 000's order, yaw error wrapped)
+    u = u_ref - K e    (u = [T - m g, tau_roll, tau_pitch, tau_yaw])
+
+The reference state is flat: attitude from the reference acceleration and yaw, Euler rates
+from the reference jerk, nominal thrust ``m |a_ref + g e_z|``. Seed 001 tracks the same way
+("u = -K e + u_des"), with the hover gain.
+
+The linear model is only valid near hover, so the position error fed to the gain is
+clamped (``max_position_error_m``), as PX4 clamps its position error: a far-away target
+becomes a bounded approach, not a flip.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightctl.controllers.base import euler_angles_and_rates, jerk_body_rates, thrust_vector_attitude
+from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
+from flightctl.types import Reference, VehicleState, Wrench
+from sim_bridge.airframe import Airframe
+from sim_bridge.rotation import wrap_pi
+
+
+class LQR:
+    """Full-state LQR about hover; one loop at the attitude rate."""
+
+    name = "lqr"
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        q_diag: tuple[float, ...],
+        r_diag: tuple[float, ...],
+        *,
+        discrete: bool = False,
+        rate_hz: float = 500.0,
+        max_position_error_m: float = 1.0,
+    ) -> None:
+        self.airframe = airframe
+        a, b = hover_linearization(airframe)
+        q, r = np.diag(q_diag), np.diag(r_diag)
+        k = dlqr_gain(a, b, q, r, 1.0 / rate_hz) if discrete else lqr_gain(a, b, q, r)
+        self.gain_matrix = k
+        self._k = tuple(tuple(float(v) for v in row) for row in k)
+        self.max_position_error_m = max_position_error_m
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        af = self.airframe
+        m, g = af.mass_kg, af.gravity_m_s2
+        ax, ay, az = reference.acceleration_m_s2
+        fx, fy, fz = m * ax, m * ay, m * (az + g)
+        if fz < 0.1 * m * g:
+            fz = 0.1 * m * g
+        q_ref, b1, b2, b3, f_norm = thrust_vector_attitude(fx, fy, fz, reference.yaw_rad)
+        rates_ref = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
+        (roll_r, pitch_r, yaw_r), (droll_r, dpitch_r, dyaw_r) = euler_angles_and_rates(q_ref, rates_ref)
+        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
+        px, py, pz = state.position_m
+        vx, vy, vz = state.velocity_m_s
+        if reference.position_m is None:
+            ex = ey = ez = 0.0
+        else:
+            rx, ry, rz = reference.position_m
+            ex, ey, ez = px - rx, py - ry, pz - rz
+            norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if norm > self.max_position_error_m:
+                scale = self.max_position_error_m / norm
+                ex, ey, ez = ex * scale, ey * scale, ez * scale
+        if reference.velocity_m_s is None:
+            evx, evy, evz = vx, vy, vz
+        else:
+            rvx, rvy, rvz = reference.velocity_m_s
+            evx, evy, evz = vx - rvx, vy - rvy, vz - rvz
+        e = (
+            ex, ey, ez,
+            wrap_pi(roll - roll_r), wrap_pi(pitch - pitch_r), wrap_pi(yaw - yaw_r),
+            evx, evy, evz,
+            droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r,
+        )
+        k0, k1, k2, k3 = self._k
+        u0 = f_norm - m * g - sum(k * v for k, v in zip(k0, e))
+        u1 = -sum(k * v for k, v in zip(k1, e))
+        u2 = -sum(k * v for k, v in zip(k2, e))
+        u3 = -sum(k * v for k, v in zip(k3, e))
+        p, q, r = state.body_rate_rad_s
+        ixx, iyy, izz = af.inertia_kg_m2
+        # Euler-angle torques of the linear model to body torques: the model's Euler
+        # accelerations equal body accelerations at hover; add the gyroscopic term.
+        return Wrench(
+            max(m * g + u0, 0.0),
+            (u1 + (izz - iyy) * q * r, u2 + (ixx - izz) * p * r, u3 + (iyy - ixx) * p * q),
+        )

@@ -1,0 +1,114 @@
+"""Luukkonen's PD controllers (seed 000; Luukkonen 2011 sec. 4 and 5).
+
+Hover (seed 000 eq. 1, Luukkonen eq. 23), altitude and attitude only::
+
+    T        = (g + Kz_D (z'_d - z') + Kz_P (z_d - z)) m / (C_phi C_theta)
+    tau_phi  = (K_phi,D (phi'_d - phi') + K_phi,P (phi_d - phi)) I_xx      (likewise theta, psi)
+
+Tracking (seed 000 "PD Tracking", Luukkonen sec. 5)::
+
+    d        = K_P (p_d - p) + K_D (v_d - v) + K_DD a_d
+    T        = m (d_x (S_theta C_psi C_phi + S_psi S_phi)
+                  + d_y (S_theta S_psi C_phi - C_psi S_phi) + (d_z + g) C_theta C_phi)
+    phi_d    = arcsin((d_x S_psi - d_y C_psi) / |d + g e_z|)
+    theta_d  = arctan((d_x C_psi + d_y S_psi) / (d_z + g))
+
+Two departures from the printed equations, both forced by physics:
+
+* the seed divides by ``d_x^2 + d_y^2 + (d_z+g)^2`` inside ``arcsin``; that is
+  dimensionally wrong (1/acceleration) and we divide by its square root, the norm;
+* ``K_DD (x''_d - x'')`` needs a measured acceleration the state does not carry, so the
+  term is the acceleration feed-forward ``K_DD a_d`` (``x''`` taken as 0).
+
+Euler rates feed the derivative terms, as in the paper; the desired Euler rates are zero.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightctl.controllers.base import euler_angles_and_rates
+from flightctl.types import Reference, VehicleState, Wrench
+from sim_bridge.airframe import Airframe
+from sim_bridge.rotation import Vec3, wrap_pi
+
+
+@dataclass(frozen=True)
+class LuukkonenGains:
+    position_kp: Vec3
+    position_kd: Vec3
+    position_kdd: Vec3
+    attitude_kp: Vec3  # roll, pitch, yaw (1/s^2)
+    attitude_kd: Vec3  # (1/s)
+
+
+class LuukkonenPD:
+    """Seed 000 PD: ``mode="tracking"`` (sec. 5) or ``mode="hover"`` (eq. 1, no x/y control)."""
+
+    name = "luukkonen-pd"
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        gains: LuukkonenGains,
+        *,
+        mode: str = "tracking",
+        tilt_max_rad: float = math.radians(35.0),
+    ) -> None:
+        if mode not in ("tracking", "hover"):
+            raise ValueError(f"mode must be 'tracking' or 'hover' (got {mode!r})")
+        self.airframe = airframe
+        self.gains = gains
+        self.mode = mode
+        self.tilt_max_rad = tilt_max_rad
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        af = self.airframe
+        m, g = af.mass_kg, af.gravity_m_s2
+        gains = self.gains
+        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
+        p = state.position_m
+        v = state.velocity_m_s
+        ref_p = reference.position_m if reference.position_m is not None else p
+        ref_v = reference.velocity_m_s if reference.velocity_m_s is not None else (0.0, 0.0, 0.0)
+        kp, kd = gains.position_kp, gains.position_kd
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        psi_d = reference.yaw_rad
+        if self.mode == "hover":
+            dz = kd[2] * (ref_v[2] - v[2]) + kp[2] * (ref_p[2] - p[2])
+            tilt_cos = max(cr * cp, 0.2)
+            thrust = (g + dz) * m / tilt_cos
+            roll_d = pitch_d = 0.0
+        else:
+            kdd = gains.position_kdd
+            a = reference.acceleration_m_s2
+            dx = kp[0] * (ref_p[0] - p[0]) + kd[0] * (ref_v[0] - v[0]) + kdd[0] * a[0]
+            dy = kp[1] * (ref_p[1] - p[1]) + kd[1] * (ref_v[1] - v[1]) + kdd[1] * a[1]
+            dz = kp[2] * (ref_p[2] - p[2]) + kd[2] * (ref_v[2] - v[2]) + kdd[2] * a[2]
+            dzg = max(dz + g, 0.1 * g)
+            # Tilt limit: scale the horizontal demand into the cone.
+            horizontal = math.hypot(dx, dy)
+            max_horizontal = dzg * math.tan(self.tilt_max_rad)
+            if horizontal > max_horizontal:
+                dx, dy = dx * max_horizontal / horizontal, dy * max_horizontal / horizontal
+            thrust = m * (dx * (sp * cy * cr + sy * sr) + dy * (sp * sy * cr - cy * sr) + dzg * cp * cr)
+            cpd, spd = math.cos(psi_d), math.sin(psi_d)
+            norm = math.sqrt(dx * dx + dy * dy + dzg * dzg)
+            roll_d = math.asin(max(-1.0, min(1.0, (dx * spd - dy * cpd) / norm)))
+            pitch_d = math.atan((dx * cpd + dy * spd) / dzg)
+        akp, akd = gains.attitude_kp, gains.attitude_kd
+        ixx, iyy, izz = af.inertia_kg_m2
+        return Wrench(
+            max(thrust, 0.0),
+            (
+                (akd[0] * (0.0 - droll) + akp[0] * wrap_pi(roll_d - roll)) * ixx,
+                (akd[1] * (0.0 - dpitch) + akp[1] * wrap_pi(pitch_d - pitch)) * iyy,
+                (akd[2] * (reference.yaw_rate_rad_s - dyaw) + akp[2] * wrap_pi(psi_d - yaw)) * izz,
+            ),
+        )

@@ -1,0 +1,176 @@
+"""Cascaded PD control (seed 001): position loop to attitude target, attitude loop to torque.
+
+Position loop (seed 001 sec. 2.1.3), at the position rate::
+
+    acc_cmd = Kp (p_des - p) + Kd (v_des - v) + a_des  [+ Ki integral, optional]
+    F_des   = m (acc_cmd + g e_z)                      (limited to a tilt cone)
+
+The attitude target points body z along ``F_des`` with the reference yaw; the collective
+thrust is ``F_des`` projected on the current body z axis, which reduces to seed 001's
+``F = m (g + acc_cmd_z)`` when level. Feed-forward body rates come from the reference
+jerk (the derivative of the thrust direction) and yaw rate.
+
+Attitude loop (seed 001 sec. 2.1.4), at the attitude rate::
+
+    M = I (Kp_att att_error + Kd_att (w_des - w)) + w x I w
+
+``att_error`` is the rotation vector from the current to the target attitude, which equals
+the seed's Euler-angle difference for small angles and stays defined at any attitude.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightctl.controllers.base import (
+    RateDivider,
+    attitude_error,
+    jerk_body_rates,
+    limit_tilt,
+    thrust_vector_attitude,
+)
+from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
+from sim_bridge.airframe import Airframe
+from sim_bridge.rotation import IDENTITY_Q, Vec3
+
+
+@dataclass(frozen=True)
+class PositionGains:
+    """Per-axis (x, y, z) gains of the position loop, 1/s^2 and 1/s (and 1/s^3 for ki)."""
+
+    kp: Vec3
+    kd: Vec3
+    ki: Vec3 = (0.0, 0.0, 0.0)
+    integral_limit_m_s2: float = 2.0  # anti-windup clamp on the integral's acceleration
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """Per-axis (roll, pitch, yaw) gains of the attitude loop, 1/s^2 and 1/s."""
+
+    kp: Vec3
+    kd: Vec3
+
+
+class AttitudePD:
+    """Attitude target to body torques (seed 001 sec. 2.1.4)."""
+
+    def __init__(self, airframe: Airframe, gains: AttitudeGains) -> None:
+        self.airframe = airframe
+        self.gains = gains
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, t_s: float, state: VehicleState, target: AttitudeTarget) -> Wrench:
+        ex, ey, ez = attitude_error(state.attitude_q, target.attitude_q)
+        p, q, r = state.body_rate_rad_s
+        pd, qd, rd = target.body_rate_rad_s
+        ad, bd, cd = target.body_accel_rad_s2
+        (kpx, kpy, kpz), (kdx, kdy, kdz) = self.gains.kp, self.gains.kd
+        ixx, iyy, izz = self.airframe.inertia_kg_m2
+        return Wrench(
+            target.thrust_n,
+            (
+                ixx * (kpx * ex + kdx * (pd - p) + ad) + (izz - iyy) * q * r,
+                iyy * (kpy * ey + kdy * (qd - q) + bd) + (ixx - izz) * p * r,
+                izz * (kpz * ez + kdz * (rd - r) + cd) + (iyy - ixx) * p * q,
+            ),
+        )
+
+
+class PositionPD:
+    """Reference to attitude target (seed 001 sec. 2.1.3), with feed-forward."""
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        gains: PositionGains,
+        *,
+        tilt_max_rad: float = math.radians(35.0),
+        rate_hz: float = 100.0,
+    ) -> None:
+        self.airframe = airframe
+        self.gains = gains
+        self.tilt_max_rad = tilt_max_rad
+        self.dt_s = 1.0 / rate_hz
+        self.min_thrust_n = 0.1 * airframe.weight_n
+        self.reset()
+
+    def reset(self) -> None:
+        self._integral = [0.0, 0.0, 0.0]
+        self.limited = False
+
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> AttitudeTarget:
+        m = self.airframe.mass_kg
+        g = self.airframe.gravity_m_s2
+        kp, kd, ki = self.gains.kp, self.gains.kd, self.gains.ki
+        px, py, pz = state.position_m
+        vx, vy, vz = state.velocity_m_s
+        ax, ay, az = reference.acceleration_m_s2
+        if reference.position_m is None:
+            ep = (0.0, 0.0, 0.0)
+        else:
+            rx, ry, rz = reference.position_m
+            ep = (rx - px, ry - py, rz - pz)
+        if reference.velocity_m_s is None:
+            ev = (-vx, -vy, -vz) if reference.position_m is not None else (0.0, 0.0, 0.0)
+        else:
+            rvx, rvy, rvz = reference.velocity_m_s
+            ev = (rvx - vx, rvy - vy, rvz - vz)
+        integral = self._integral
+        acc = [kp[i] * ep[i] + kd[i] * ev[i] + integral[i] for i in range(3)]
+        fx, fy, fz = m * (acc[0] + ax), m * (acc[1] + ay), m * (acc[2] + az + g)
+        fx, fy, fz, limited = limit_tilt(fx, fy, fz, self.tilt_max_rad, self.min_thrust_n)
+        self.limited = limited
+        if not limited and reference.position_m is not None:
+            # Conditional integration: an integral never grows while the demand is clipped.
+            lim = self.gains.integral_limit_m_s2
+            for i in range(3):
+                if ki[i] != 0.0:
+                    integral[i] = min(max(integral[i] + ki[i] * ep[i] * self.dt_s, -lim), lim)
+        q_des, b1, b2, b3, f_norm = thrust_vector_attitude(fx, fy, fz, reference.yaw_rad)
+        # Collective thrust: the desired force projected on the current body z axis.
+        qw, qx, qy, qz = state.attitude_q
+        c3x = 2.0 * (qx * qz + qw * qy)
+        c3y = 2.0 * (qy * qz - qw * qx)
+        c3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+        thrust_n = max(fx * c3x + fy * c3y + fz * c3z, 0.0)
+        rates = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
+        return AttitudeTarget(q_des, thrust_n, rates)
+
+
+class CascadedPD:
+    """Position PD (outer, position rate) feeding attitude PD (inner, every call)."""
+
+    name = "pd"
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        position_gains: PositionGains,
+        attitude_gains: AttitudeGains,
+        *,
+        tilt_max_rad: float = math.radians(35.0),
+        position_rate_hz: float = 100.0,
+        attitude_rate_hz: float = 500.0,
+    ) -> None:
+        self.position = PositionPD(airframe, position_gains, tilt_max_rad=tilt_max_rad, rate_hz=position_rate_hz)
+        self.attitude = AttitudePD(airframe, attitude_gains)
+        self._divider = RateDivider(position_rate_hz, attitude_rate_hz)
+        self._target = AttitudeTarget(IDENTITY_Q, airframe.weight_n)
+
+    def reset(self) -> None:
+        self.position.reset()
+        self.attitude.reset()
+        self._divider.reset()
+
+    @property
+    def attitude_target(self) -> AttitudeTarget:
+        return self._target
+
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        if self._divider.due(t_s):
+            self._target = self.position.update(t_s, state, reference)
+        return self.attitude.update(t_s, state, self._target)

@@ -1,0 +1,140 @@
+"""Flight parameters (gains, loop rates, limits) from YAML, validated once.
+
+The schema is the one of ``params/gains.yaml``. Errors are :class:`ParamError` naming the
+file, the dotted key and the rule.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightctl.controllers.luukkonen import LuukkonenGains
+from flightctl.controllers.pd import AttitudeGains, PositionGains
+from sim_bridge.airframe import PARAMS_DIR
+from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
+
+DEFAULT_GAINS_PATH = PARAMS_DIR / "gains.yaml"
+SEED001_GAINS_PATH = PARAMS_DIR / "gains_seed001.yaml"
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Loop rates (Hz). Attitude and position loops run on integer dividers of physics."""
+
+    physics_hz: float
+    attitude_hz: float
+    position_hz: float
+
+    @property
+    def physics_per_attitude(self) -> int:
+        return round(self.physics_hz / self.attitude_hz)
+
+
+@dataclass(frozen=True)
+class LQRWeights:
+    q_diag: tuple[float, ...]  # 12 state weights, seed 000 order (x y z roll pitch yaw, then rates)
+    r_diag: tuple[float, ...]  # 4 input weights: thrust (N), roll, pitch, yaw torque (N m)
+    discrete: bool  # dlqr at the loop rate (seed 001) instead of the continuous CARE (seed 000)
+    max_position_error_m: float
+
+
+@dataclass(frozen=True)
+class FlightParams:
+    rates: Rates
+    tilt_max_rad: float
+    motor_lag_effective_time_constant_s: float
+    pd_position: PositionGains
+    pd_attitude: AttitudeGains
+    luukkonen: LuukkonenGains
+    lqr: LQRWeights
+    source: str
+
+
+def _check_divides(section: Section, key: str, rate: float, base: float, base_name: str) -> None:
+    ratio = base / rate
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise section.error(key, f"must divide {base_name} ({base:g} Hz / {rate:g} Hz = {ratio:.4g} is not whole)")
+
+
+def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
+    s = Section(source, data)
+    rates_s = s.section("rates_hz")
+    physics = rates_s.number("physics", gt=0.0, le=100000.0)
+    attitude = rates_s.number("attitude", gt=0.0)
+    position = rates_s.number("position", gt=0.0)
+    _check_divides(rates_s, "attitude", attitude, physics, "rates_hz.physics")
+    _check_divides(rates_s, "position", position, attitude, "rates_hz.attitude")
+    rates_s.finish()
+
+    tilt_deg = s.number("tilt_max_deg", gt=0.0, lt=90.0)
+    lag = s.section("motor_lag_compensation")
+    tau_eff = lag.number("effective_time_constant_s", ge=0.0, le=1.0)
+    lag.finish()
+
+    pd = s.section("pd")
+    position_gains = PositionGains(
+        kp=pd.vector("position_kp", 3, ge=0.0),
+        kd=pd.vector("position_kd", 3, ge=0.0),
+        ki=pd.vector("position_ki", 3, ge=0.0),
+        integral_limit_m_s2=pd.number("integral_limit_m_s2", ge=0.0),
+    )
+    attitude_gains = AttitudeGains(kp=pd.vector("attitude_kp", 3, ge=0.0), kd=pd.vector("attitude_kd", 3, ge=0.0))
+    pd.finish()
+
+    lk = s.section("luukkonen_pd")
+    luukkonen = LuukkonenGains(
+        position_kp=lk.vector("position_kp", 3, ge=0.0),
+        position_kd=lk.vector("position_kd", 3, ge=0.0),
+        position_kdd=lk.vector("position_kdd", 3, ge=0.0),
+        attitude_kp=lk.vector("attitude_kp", 3, ge=0.0),
+        attitude_kd=lk.vector("attitude_kd", 3, ge=0.0),
+    )
+    lk.finish()
+
+    lq = s.section("lqr")
+    q_diag = lq.vector("q_diag", 12)
+    r_diag = lq.vector("r_diag", 4)
+    _check_definite(lq, "q_diag", q_diag, strict=False)
+    _check_definite(lq, "r_diag", r_diag, strict=True)
+    weights = LQRWeights(
+        q_diag=q_diag,
+        r_diag=r_diag,
+        discrete=lq.boolean("discrete"),
+        max_position_error_m=lq.number("max_position_error_m", gt=0.0),
+    )
+    lq.finish()
+    s.finish()
+    return FlightParams(
+        rates=Rates(physics, attitude, position),
+        tilt_max_rad=math.radians(tilt_deg),
+        motor_lag_effective_time_constant_s=tau_eff,
+        pd_position=position_gains,
+        pd_attitude=attitude_gains,
+        luukkonen=luukkonen,
+        lqr=weights,
+        source=source,
+    )
+
+
+def _check_definite(section: Section, key: str, diag: tuple[float, ...], *, strict: bool) -> None:
+    eigenvalues = np.linalg.eigvalsh(np.diag(diag))
+    worst = int(np.argmin(eigenvalues))
+    if strict and not eigenvalues[worst] > 0.0:
+        raise section.error(key, f"R must be positive definite (entry {worst} is {diag[worst]:g})")
+    if not strict and eigenvalues[worst] < 0.0:
+        raise section.error(key, f"Q must be positive semi-definite (entry {worst} is {diag[worst]:g})")
+
+
+def load_flight_params(path: str | Path = DEFAULT_GAINS_PATH, overrides: Iterable[str] = ()) -> FlightParams:
+    """Load and validate a gains file, with optional ``key=value`` overrides."""
+    source = str(path)
+    data = apply_overrides(load_yaml_mapping(path), overrides, source)
+    return flight_params_from_mapping(data, source)
+
+
+__all__ = ["FlightParams", "LQRWeights", "ParamError", "Rates", "load_flight_params"]

@@ -1,0 +1,180 @@
+"""Strict reading of the YAML parameter files.
+
+Every file is read once, validated whole, and turned into frozen values; nothing flies
+half-configured. A problem raises :class:`ParamError` naming the file, the dotted key and
+the rule that was broken, e.g.::
+
+    params/crazyflie.yaml: inertia_kg_m2.xx: must be > 0 (got -1.43e-05)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ParamError(ValueError):
+    """A parameter file or override broke a rule. ``str()`` names file, key and rule."""
+
+    def __init__(self, source: str, key: str, rule: str) -> None:
+        self.source = source
+        self.key = key
+        self.rule = rule
+        where = f"{source}: {key}" if key else source
+        super().__init__(f"{where}: {rule}")
+
+
+def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """Read a YAML file whose top level must be a mapping."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ParamError(source, "", f"cannot read file ({exc.strerror or exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ParamError(source, "", f"not valid YAML{at}") from None
+    if not isinstance(data, dict):
+        raise ParamError(source, "", "top level must be a mapping of keys to values")
+    return data
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str], source: str) -> dict[str, Any]:
+    """Apply ``key=value`` overrides (dotted keys, YAML-parsed values) to a copy of ``data``.
+
+    Only existing keys may be overridden, so a typo is an error, not a silently new key.
+    """
+    result = _deep_copy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ParamError(source, item, "override must look like key=value")
+        dotted, _, raw = item.partition("=")
+        dotted = dotted.strip()
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise ParamError(source, dotted, f"cannot parse override value {raw!r}") from None
+        parts = dotted.split(".")
+        node: Any = result
+        for depth, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                known = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a mapping)"
+                prefix = ".".join(parts[: depth + 1])
+                raise ParamError(source, prefix, f"no such parameter to override (known here: {known})")
+            if depth == len(parts) - 1:
+                node[part] = value
+            else:
+                node = node[part]
+    return result
+
+
+def _deep_copy(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _deep_copy(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_deep_copy(v) for v in value]
+    return value
+
+
+class Section:
+    """A mapping being validated. Each accessor consumes a key; :meth:`finish` rejects leftovers."""
+
+    def __init__(self, source: str, data: Mapping[str, Any], prefix: str = "") -> None:
+        self.source = source
+        self.prefix = prefix
+        self._data = data
+        self._used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def error(self, key: str, rule: str) -> ParamError:
+        return ParamError(self.source, self._key(key), rule)
+
+    def has(self, key: str) -> bool:
+        return key in self._data
+
+    def raw(self, key: str) -> Any:
+        if key not in self._data:
+            raise self.error(key, "missing (required)")
+        self._used.add(key)
+        return self._data[key]
+
+    def number(
+        self,
+        key: str,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        le: float | None = None,
+        lt: float | None = None,
+    ) -> float:
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number (got {type(value).__name__} {value!r})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(key, f"must be finite (got {value})")
+        if gt is not None and not value > gt:
+            raise self.error(key, f"must be > {gt:g} (got {value:g})")
+        if ge is not None and not value >= ge:
+            raise self.error(key, f"must be >= {ge:g} (got {value:g})")
+        if le is not None and not value <= le:
+            raise self.error(key, f"must be <= {le:g} (got {value:g})")
+        if lt is not None and not value < lt:
+            raise self.error(key, f"must be < {lt:g} (got {value:g})")
+        return value
+
+    def integer(self, key: str, *, ge: int | None = None) -> int:
+        value = self.raw(key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"must be an integer (got {type(value).__name__} {value!r})")
+        if ge is not None and value < ge:
+            raise self.error(key, f"must be >= {ge} (got {value})")
+        return value
+
+    def boolean(self, key: str) -> bool:
+        value = self.raw(key)
+        if not isinstance(value, bool):
+            raise self.error(key, f"must be true or false (got {value!r})")
+        return value
+
+    def choice(self, key: str, choices: Iterable[str]) -> str:
+        options = tuple(choices)
+        value = self.raw(key)
+        if value not in options:
+            raise self.error(key, f"must be one of {', '.join(options)} (got {value!r})")
+        return value
+
+    def vector(self, key: str, length: int, *, ge: float | None = None, gt: float | None = None) -> tuple[float, ...]:
+        value = self.raw(key)
+        if not isinstance(value, list) or len(value) != length:
+            raise self.error(key, f"must be a list of {length} numbers (got {value!r})")
+        out = []
+        for i, item in enumerate(value):
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+                raise self.error(f"{key}[{i}]", f"must be a finite number (got {item!r})")
+            if ge is not None and item < ge:
+                raise self.error(f"{key}[{i}]", f"must be >= {ge:g} (got {item:g})")
+            if gt is not None and not item > gt:
+                raise self.error(f"{key}[{i}]", f"must be > {gt:g} (got {item:g})")
+            out.append(float(item))
+        return tuple(out)
+
+    def section(self, key: str) -> Section:
+        value = self.raw(key)
+        if not isinstance(value, dict):
+            raise self.error(key, f"must be a mapping (got {type(value).__name__})")
+        return Section(self.source, value, f"{self._key(key)}.")
+
+    def finish(self) -> None:
+        unknown = sorted(set(self._data) - self._used)
+        if unknown:
+            raise self.error(unknown[0], "unknown key (check the spelling; see params/ for the schema)")
