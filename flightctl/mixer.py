@@ -37,11 +37,8 @@ class Mixer:
             raise ValueError(f"the mixer needs 4 rotors (allocation shape {alloc.shape})")
         inverse = np.linalg.inv(alloc)
         # Columns of the inverse: rotor thrust per unit of T, tau_x, tau_y, tau_z.
-        self._c_thrust = tuple(float(v) for v in inverse[:, 0])
-        self._c_roll = tuple(float(v) for v in inverse[:, 1])
-        self._c_pitch = tuple(float(v) for v in inverse[:, 2])
-        self._c_yaw = tuple(float(v) for v in inverse[:, 3])
-        if min(self._c_thrust) <= 0.0:
+        self._columns = tuple(tuple(float(v) for v in inverse[:, j]) for j in range(4))
+        if min(self._columns[0]) <= 0.0:
             raise ValueError("every rotor must contribute positive thrust to the collective")
         self.airframe = airframe
         self.k_f = airframe.thrust_coefficient_n_s2
@@ -50,52 +47,66 @@ class Mixer:
         self._allocation = alloc
 
     def rotor_thrusts_n(self, wrench: Wrench) -> tuple[tuple[float, float, float, float], bool]:
-        """Per-rotor thrust (N) realising ``wrench`` under the saturation priority."""
+        """Per-rotor thrust (N) realising ``wrench`` under the saturation priority.
+
+        Unrolled over the four rotors: this runs on every attitude tick.
+        """
         thrust = wrench.thrust_n
         tx, ty, tz = wrench.torque_n_m
         f_max = self.max_rotor_thrust_n
-        ct, cr, cp, cy = self._c_thrust, self._c_roll, self._c_pitch, self._c_yaw
+        (t1, t2, t3, t4), (r1, r2, r3, r4), (p1, p2, p3, p4), (y1, y2, y3, y4) = self._columns
         saturated = False
-        if not (math.isfinite(thrust) and math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tz)):
+        if not math.isfinite(thrust + tx + ty + tz):
             # A non-finite request is a controller fault: command zero torque at the
             # requested (or zero) thrust rather than pass NaN to the motors.
             thrust = thrust if math.isfinite(thrust) else 0.0
             tx = ty = tz = 0.0
             saturated = True
-        d = [cr[i] * tx + cp[i] * ty for i in range(4)]
-        spread = max(d) - min(d)
+        # 1. roll/pitch part; scaled only if its spread alone exceeds the rotor range
+        d1, d2, d3, d4 = r1 * tx + p1 * ty, r2 * tx + p2 * ty, r3 * tx + p3 * ty, r4 * tx + p4 * ty
+        spread = max(d1, d2, d3, d4) - min(d1, d2, d3, d4)
         if spread > f_max:
             scale = f_max / spread
-            d = [v * scale for v in d]
+            d1, d2, d3, d4 = d1 * scale, d2 * scale, d3 * scale, d4 * scale
             saturated = True
-        # Collective range that keeps thrust + roll/pitch inside [0, f_max] on every rotor.
-        lo = max(-d[i] / ct[i] for i in range(4))
-        hi = min((f_max - d[i]) / ct[i] for i in range(4))
+        # 2. collective range keeping thrust + roll/pitch inside [0, f_max] on every rotor
+        lo = max(-d1 / t1, -d2 / t2, -d3 / t3, -d4 / t4)
+        hi = min((f_max - d1) / t1, (f_max - d2) / t2, (f_max - d3) / t3, (f_max - d4) / t4)
         if thrust < lo:
             thrust, saturated = lo, True
         elif thrust > hi:
             thrust, saturated = hi, True
-        base = [ct[i] * thrust + d[i] for i in range(4)]
-        # Largest yaw fraction that still fits.
+        b1, b2, b3, b4 = t1 * thrust + d1, t2 * thrust + d2, t3 * thrust + d3, t4 * thrust + d4
+        # 3. largest yaw fraction that still fits
         alpha = 1.0
-        for i in range(4):
-            y = cy[i] * tz
-            if y > 0.0 and base[i] + y > f_max:
-                alpha = min(alpha, (f_max - base[i]) / y)
-            elif y < 0.0 and base[i] + y < 0.0:
-                alpha = min(alpha, -base[i] / y)
+        for base, y in ((b1, y1 * tz), (b2, y2 * tz), (b3, y3 * tz), (b4, y4 * tz)):
+            if y > 0.0 and base + y > f_max:
+                alpha = min(alpha, (f_max - base) / y)
+            elif y < 0.0 and base + y < 0.0:
+                alpha = min(alpha, -base / y)
         if alpha < 1.0:
             alpha = max(alpha, 0.0)
             saturated = True
-        f = tuple(min(max(base[i] + alpha * cy[i] * tz, 0.0), f_max) for i in range(4))
-        return f, saturated  # type: ignore[return-value]
+        yaw = alpha * tz
+        # 4. final clip against rounding
+        f1, f2, f3, f4 = b1 + y1 * yaw, b2 + y2 * yaw, b3 + y3 * yaw, b4 + y4 * yaw
+        return (
+            (0.0 if f1 < 0.0 else f_max if f1 > f_max else f1),
+            (0.0 if f2 < 0.0 else f_max if f2 > f_max else f2),
+            (0.0 if f3 < 0.0 else f_max if f3 > f_max else f3),
+            (0.0 if f4 < 0.0 else f_max if f4 > f_max else f4),
+        ), saturated
 
     def mix(self, wrench: Wrench) -> MotorCommand:
         """Rotor speed commands (rad/s) for a thrust and torque request."""
-        f, saturated = self.rotor_thrusts_n(wrench)
+        return MotorCommand(*self.rotor_speeds_rad_s(wrench))
+
+    def rotor_speeds_rad_s(self, wrench: Wrench) -> tuple[tuple[float, float, float, float], bool]:
+        """``(rotor speeds, saturated)``: :meth:`mix` without building the result type."""
+        (f1, f2, f3, f4), saturated = self.rotor_thrusts_n(wrench)
         k = self.k_f
-        w = (math.sqrt(f[0] / k), math.sqrt(f[1] / k), math.sqrt(f[2] / k), math.sqrt(f[3] / k))
-        return MotorCommand(w, saturated)
+        sqrt = math.sqrt
+        return (sqrt(f1 / k), sqrt(f2 / k), sqrt(f3 / k), sqrt(f4 / k)), saturated
 
     def wrench_of(self, rotor_thrusts_n: tuple[float, ...]) -> Wrench:
         """The forward map: thrust and torque produced by given rotor thrusts."""

@@ -66,5 +66,5 @@ class ControlPipeline:
     def step(self, t_s: float, state: VehicleState, reference: Reference) -> MotorCommand:
         wrench = self.controller.update(t_s, state, reference)
         self.last_wrench = wrench
-        mixed = self.mixer.mix(wrench)
-        return MotorCommand(self.lag.update(mixed.rotor_speed_rad_s), mixed.saturated)
+        speeds, saturated = self.mixer.rotor_speeds_rad_s(wrench)
+        return MotorCommand(self.lag.update(speeds), saturated)

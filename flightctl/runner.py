@@ -103,8 +103,8 @@ def simulate(
         attitude_q=initial_attitude_q,
     )
     pipeline.reset()
-    n_steps = int(round(duration_s * physics_hz))
-    dt = plant.dt_s
+    n_ticks = int(round(duration_s * physics_hz)) // divider
+    dt = plant.dt_s * divider
     rec_t: list[float] = []
     rec_state: list[tuple] = []
     rec_ref: list[tuple] = []
@@ -113,32 +113,34 @@ def simulate(
     rec_sat: list[bool] = []
     rec_tick: list[float] = []
     nan3 = (math.nan, math.nan, math.nan)
-    cmd = plant.state.rotor_speed_rad_s
     status = ExitStatus.RUNNING
     reference = trajectory.reference
+    plant_step = plant.step
+    running = ExitStatus.RUNNING
+    physics_steps = range(divider)
     clock = time.perf_counter
     wall_start = clock()
-    for k in range(n_steps):
-        if k % divider == 0:
-            t = k * dt
-            s = plant.state
-            state = VehicleState(s.position_m, s.velocity_m_s, s.attitude_q, s.body_rate_rad_s)
-            ref = reference(t)
-            if time_ticks:
-                t0 = clock()
-                command = pipeline.step(t, state, ref)
-                rec_tick.append(clock() - t0)
-            else:
-                command = pipeline.step(t, state, ref)
-            cmd = command.rotor_speed_rad_s
-            rec_t.append(t)
-            rec_state.append(s)
-            rec_ref.append((ref.position_m or nan3, ref.velocity_m_s or nan3))
-            rec_wrench.append(pipeline.last_wrench)
-            rec_cmd.append(cmd)
-            rec_sat.append(command.saturated)
-        status = plant.step(cmd)
-        if status is not ExitStatus.RUNNING:
+    for k in range(n_ticks):
+        t = k * dt
+        s = plant.state
+        state = VehicleState(s.position_m, s.velocity_m_s, s.attitude_q, s.body_rate_rad_s)
+        ref = reference(t)
+        if time_ticks:
+            t0 = clock()
+            command = pipeline.step(t, state, ref)
+            rec_tick.append(clock() - t0)
+        else:
+            command = pipeline.step(t, state, ref)
+        cmd = command.rotor_speed_rad_s
+        rec_t.append(t)
+        rec_state.append(s)
+        rec_ref.append((ref.position_m or nan3, ref.velocity_m_s or nan3))
+        rec_wrench.append(pipeline.last_wrench)
+        rec_cmd.append(cmd)
+        rec_sat.append(command.saturated)
+        for _ in physics_steps:  # zero-order hold between control ticks
+            status = plant_step(cmd)
+        if status is not running:
             break
     wall_s = clock() - wall_start
     if status is ExitStatus.RUNNING:

@@ -5,8 +5,8 @@ position, velocity, attitude quaternion (body to world), body rates, and the fou
 speeds behind a first-order motor lag. Forces: per-rotor thrust ``k_f w^2`` along body z,
 gravity, optional linear drag against the air (wind). Torques: rotor thrust moments and
 yaw reaction torques from :meth:`Airframe.allocation_matrix`, minus the gyroscopic
-coupling ``w x I w``. Integrated by fixed-step classical RK4 (1 kHz by default);
-deterministic for a given command sequence.
+coupling ``w x I w``. The rigid body is integrated by fixed-step classical RK4 (1 kHz by
+default) and the linear motor lag exactly; deterministic for a given command sequence.
 
 Rather than produce garbage, :meth:`Quadrotor.step` stops with a named
 :class:`ExitStatus` when the state becomes non-finite, flies away or over-spins.
@@ -99,6 +99,10 @@ class Quadrotor:
         self.limits = limits
         alloc = airframe.allocation_matrix()
         self._alloc = tuple(tuple(float(v) for v in row) for row in alloc)
+        self._wrench, self._rigid_body = self._build_rigid_body()
+        self._decay_half = math.exp(-0.5 * dt_s / airframe.motor_time_constant_s)
+        self._decay_full = math.exp(-dt_s / airframe.motor_time_constant_s)
+        self._still_air = self.wind == Wind()
         self.t_s = 0.0
         self.status = ExitStatus.RUNNING
         self._s: list[float] = []
@@ -159,46 +163,61 @@ class Quadrotor:
 
     # -- dynamics --------------------------------------------------------------------------
 
-    def derivative(self, s: list[float] | tuple[float, ...], cmd: tuple[float, ...], wind: Vec3) -> tuple[float, ...]:
-        """Time derivative of the 17-element state for motor speed commands ``cmd``."""
+    def _build_rigid_body(self):
+        """Closures over the airframe constants for the hot path.
+
+        ``wrench(w1..w4)`` gives collective thrust and body torques of rotor speeds;
+        ``rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust, tau_x, tau_y, tau_z, wind)``
+        the derivatives of velocity, quaternion and body rates.
+        """
         af = self.airframe
         kf = af.thrust_coefficient_n_s2
-        m = af.mass_kg
+        inv_m = 1.0 / af.mass_kg
         ixx, iyy, izz = af.inertia_kg_m2
-        inv_tau = 1.0 / af.motor_time_constant_s
-        (_, _, _, _), (ax, ay, ay2, ay3), (bx, by, bz, bw), (cx, cy, cz, cw) = self._alloc
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        p, q, r = s[10], s[11], s[12]
-        w1, w2, w3, w4 = s[13], s[14], s[15], s[16]
-        f1, f2, f3, f4 = kf * w1 * w1, kf * w2 * w2, kf * w3 * w3, kf * w4 * w4
-        thrust = f1 + f2 + f3 + f4
-        tau_x = ax * f1 + ay * f2 + ay2 * f3 + ay3 * f4
-        tau_y = bx * f1 + by * f2 + bz * f3 + bw * f4
-        tau_z = cx * f1 + cy * f2 + cz * f3 + cw * f4
-        # body z axis in the world frame: third column of R(q)
-        b3x = 2.0 * (qx * qz + qw * qy)
-        b3y = 2.0 * (qy * qz - qw * qx)
-        b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+        inv_ixx, inv_iyy, inv_izz = 1.0 / ixx, 1.0 / iyy, 1.0 / izz
+        gyro_x, gyro_y, gyro_z = izz - iyy, ixx - izz, iyy - ixx
+        g = af.gravity_m_s2
         c = af.drag_coefficient_n_s_m
-        vx, vy, vz = s[3], s[4], s[5]
-        acc_x = (thrust * b3x - c * (vx - wind[0])) / m
-        acc_y = (thrust * b3y - c * (vy - wind[1])) / m
-        acc_z = (thrust * b3z - c * (vz - wind[2])) / m - af.gravity_m_s2
-        return (
-            vx, vy, vz,
-            acc_x, acc_y, acc_z,
-            0.5 * (-qx * p - qy * q - qz * r),
-            0.5 * (qw * p + qy * r - qz * q),
-            0.5 * (qw * q - qx * r + qz * p),
-            0.5 * (qw * r + qx * q - qy * p),
-            (tau_x - (izz - iyy) * q * r) / ixx,
-            (tau_y - (ixx - izz) * p * r) / iyy,
-            (tau_z - (iyy - ixx) * p * q) / izz,
-            (cmd[0] - w1) * inv_tau,
-            (cmd[1] - w2) * inv_tau,
-            (cmd[2] - w3) * inv_tau,
-            (cmd[3] - w4) * inv_tau,
-        )
+        (_, _, _, _), (ax1, ax2, ax3, ax4), (ay1, ay2, ay3, ay4), (az1, az2, az3, az4) = self._alloc
+
+        def wrench(w1, w2, w3, w4):
+            f1, f2, f3, f4 = kf * w1 * w1, kf * w2 * w2, kf * w3 * w3, kf * w4 * w4
+            return (
+                f1 + f2 + f3 + f4,
+                ax1 * f1 + ax2 * f2 + ax3 * f3 + ax4 * f4,
+                ay1 * f1 + ay2 * f2 + ay3 * f3 + ay4 * f4,
+                az1 * f1 + az2 * f2 + az3 * f3 + az4 * f4,
+            )
+
+        def rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust, tau_x, tau_y, tau_z, wind):
+            # body z axis in the world frame: third column of R(q)
+            b3x = 2.0 * (qx * qz + qw * qy)
+            b3y = 2.0 * (qy * qz - qw * qx)
+            b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+            return (
+                (thrust * b3x - c * (vx - wind[0])) * inv_m,
+                (thrust * b3y - c * (vy - wind[1])) * inv_m,
+                (thrust * b3z - c * (vz - wind[2])) * inv_m - g,
+                0.5 * (-qx * p - qy * q - qz * r),
+                0.5 * (qw * p + qy * r - qz * q),
+                0.5 * (qw * q - qx * r + qz * p),
+                0.5 * (qw * r + qx * q - qy * p),
+                (tau_x - gyro_x * q * r) * inv_ixx,
+                (tau_y - gyro_y * p * r) * inv_iyy,
+                (tau_z - gyro_z * p * q) * inv_izz,
+            )
+
+        return wrench, rigid_body
+
+    def derivative(self, s, cmd, wind: Vec3 = ZERO3) -> tuple[float, ...]:
+        """Time derivative of the 17-element state for motor speed commands ``cmd`` (rad/s).
+
+        State order: position (3), velocity (3), quaternion w x y z (4), body rates (3),
+        rotor speeds (4). Forces and torques as in the module docstring.
+        """
+        inv_tau = 1.0 / self.airframe.motor_time_constant_s
+        rest = self._rigid_body(*s[3:13], *self._wrench(*s[13:17]), wind)
+        return (s[3], s[4], s[5], *rest, *((c - w) * inv_tau for c, w in zip(cmd, s[13:17])))
 
     def step(self, rotor_speed_cmd_rad_s: tuple[float, float, float, float] | list[float]) -> ExitStatus:
         """Advance one fixed step ``dt_s`` holding the motor speed commands (rad/s).
@@ -206,37 +225,81 @@ class Quadrotor:
         Commands are clipped to ``[0, max_rotor_speed_rad_s]`` (the motor's speed limit);
         a non-finite command is treated as zero. Returns the exit status, which stays
         non-``RUNNING`` once set (further steps do nothing).
+
+        The rotor speeds obey a linear first-order lag under a held command, so they are
+        advanced exactly (``w(t) = c + (w0 - c) exp(-t / tau)``) and fed to the classical
+        RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h``.
         """
         if self.status is not ExitStatus.RUNNING:
             return self.status
         w_max = self.airframe.max_rotor_speed_rad_s
-        cmd = tuple(min(max(c, 0.0), w_max) if c == c else 0.0 for c in rotor_speed_cmd_rad_s)
+        c1, c2, c3, c4 = rotor_speed_cmd_rad_s
+        c1 = 0.0 if not c1 > 0.0 else w_max if c1 > w_max else c1
+        c2 = 0.0 if not c2 > 0.0 else w_max if c2 > w_max else c2
+        c3 = 0.0 if not c3 > 0.0 else w_max if c3 > w_max else c3
+        c4 = 0.0 if not c4 > 0.0 else w_max if c4 > w_max else c4
         h = self.dt_s
-        t = self.t_s
-        wind = self.wind.velocity_m_s(t)
-        wind_mid = self.wind.velocity_m_s(t + 0.5 * h)
-        wind_end = self.wind.velocity_m_s(t + h)
-        s = self._s
-        f = self.derivative
-        k1 = f(s, cmd, wind)
-        k2 = f([a + 0.5 * h * b for a, b in zip(s, k1)], cmd, wind_mid)
-        k3 = f([a + 0.5 * h * b for a, b in zip(s, k2)], cmd, wind_mid)
-        k4 = f([a + h * b for a, b in zip(s, k3)], cmd, wind_end)
+        if self._still_air:
+            wind = wind_mid = wind_end = ZERO3
+        else:
+            t = self.t_s
+            wind = self.wind.velocity_m_s(t)
+            wind_mid = self.wind.velocity_m_s(t + 0.5 * h)
+            wind_end = self.wind.velocity_m_s(t + h)
+        px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, w1, w2, w3, w4 = self._s
+        dh, de = self._decay_half, self._decay_full
+        m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
+        e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
+        f = self._rigid_body
+        wrench = self._wrench
+        t1, x1, y1, z1 = wrench(w1, w2, w3, w4)
+        tm, xm, ym, zm = wrench(m1, m2, m3, m4)
+        te, xe, ye, ze = wrench(e1, e2, e3, e4)
+        hh = 0.5 * h
         h6 = h / 6.0
-        s = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+        # Classical RK4 stages; each stage's velocity is the position derivative.
+        ax1, ay1, az1, dw1, dx1, dy1, dz1, dp1, dq1, dr1 = f(vx, vy, vz, qw, qx, qy, qz, p, q, r, t1, x1, y1, z1, wind)
+        vx2, vy2, vz2 = vx + hh * ax1, vy + hh * ay1, vz + hh * az1
+        ax2, ay2, az2, dw2, dx2, dy2, dz2, dp2, dq2, dr2 = f(
+            vx2, vy2, vz2, qw + hh * dw1, qx + hh * dx1, qy + hh * dy1, qz + hh * dz1,
+            p + hh * dp1, q + hh * dq1, r + hh * dr1, tm, xm, ym, zm, wind_mid)
+        vx3, vy3, vz3 = vx + hh * ax2, vy + hh * ay2, vz + hh * az2
+        ax3, ay3, az3, dw3, dx3, dy3, dz3, dp3, dq3, dr3 = f(
+            vx3, vy3, vz3, qw + hh * dw2, qx + hh * dx2, qy + hh * dy2, qz + hh * dz2,
+            p + hh * dp2, q + hh * dq2, r + hh * dr2, tm, xm, ym, zm, wind_mid)
+        vx4, vy4, vz4 = vx + h * ax3, vy + h * ay3, vz + h * az3
+        ax4, ay4, az4, dw4, dx4, dy4, dz4, dp4, dq4, dr4 = f(
+            vx4, vy4, vz4, qw + h * dw3, qx + h * dx3, qy + h * dy3, qz + h * dz3,
+            p + h * dp3, q + h * dq3, r + h * dr3, te, xe, ye, ze, wind_end)
+        s = [
+            px + h6 * (vx + 2.0 * (vx2 + vx3) + vx4),
+            py + h6 * (vy + 2.0 * (vy2 + vy3) + vy4),
+            pz + h6 * (vz + 2.0 * (vz2 + vz3) + vz4),
+            vx + h6 * (ax1 + 2.0 * (ax2 + ax3) + ax4),
+            vy + h6 * (ay1 + 2.0 * (ay2 + ay3) + ay4),
+            vz + h6 * (az1 + 2.0 * (az2 + az3) + az4),
+            qw + h6 * (dw1 + 2.0 * (dw2 + dw3) + dw4),
+            qx + h6 * (dx1 + 2.0 * (dx2 + dx3) + dx4),
+            qy + h6 * (dy1 + 2.0 * (dy2 + dy3) + dy4),
+            qz + h6 * (dz1 + 2.0 * (dz2 + dz3) + dz4),
+            p + h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4),
+            q + h6 * (dq1 + 2.0 * (dq2 + dq3) + dq4),
+            r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4),
+            e1, e2, e3, e4,
+        ]
         self._steps += 1
         self.t_s = self._t0_s + self._steps * h
         # Renormalise the quaternion (RK4 does not preserve the unit norm exactly).
+        # A NaN or infinity anywhere makes the sum non-finite.
         qn = math.sqrt(s[6] * s[6] + s[7] * s[7] + s[8] * s[8] + s[9] * s[9])
-        if not (qn > 0.0 and math.isfinite(qn)) or not all(math.isfinite(v) for v in s):
+        if not (qn > 0.0 and math.isfinite(math.fsum(s) + qn)):
             self.status = ExitStatus.NONFINITE
             return self.status
         s[6] /= qn
         s[7] /= qn
         s[8] /= qn
         s[9] /= qn
-        kf = self.airframe.thrust_coefficient_n_s2
-        self._thrust_n = kf * (s[13] * s[13] + s[14] * s[14] + s[15] * s[15] + s[16] * s[16])
+        self._thrust_n = te
         self._on_ground = False
         if self.ground_z_m is not None and s[2] <= self.ground_z_m:
             self._ground_contact(s)

@@ -51,20 +51,30 @@ class LQR:
         self.gain_matrix = k
         self._k = tuple(tuple(float(v) for v in row) for row in k)
         self.max_position_error_m = max_position_error_m
+        self._cached_reference: Reference | None = None
+        self._cached_nominal: tuple[float, tuple[float, ...]] = (0.0, ())
 
     def reset(self) -> None:
         pass
 
+    def _reference_state(self, reference: Reference) -> tuple[float, tuple[float, ...]]:
+        """Nominal thrust and (attitude, Euler rate) reference from the flat outputs."""
+        if reference is self._cached_reference:
+            return self._cached_nominal
+        m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
+        ax, ay, az = reference.acceleration_m_s2
+        fz = max(m * (az + g), 0.1 * m * g)
+        q_ref, b1, b2, b3, f_norm = thrust_vector_attitude(m * ax, m * ay, fz, reference.yaw_rad)
+        rates_ref = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
+        angles, euler_rates = euler_angles_and_rates(q_ref, rates_ref)
+        self._cached_reference = reference
+        self._cached_nominal = (f_norm, (*angles, *euler_rates))
+        return self._cached_nominal
+
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         af = self.airframe
         m, g = af.mass_kg, af.gravity_m_s2
-        ax, ay, az = reference.acceleration_m_s2
-        fx, fy, fz = m * ax, m * ay, m * (az + g)
-        if fz < 0.1 * m * g:
-            fz = 0.1 * m * g
-        q_ref, b1, b2, b3, f_norm = thrust_vector_attitude(fx, fy, fz, reference.yaw_rad)
-        rates_ref = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
-        (roll_r, pitch_r, yaw_r), (droll_r, dpitch_r, dyaw_r) = euler_angles_and_rates(q_ref, rates_ref)
+        f_norm, (roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r) = self._reference_state(reference)
         (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
         px, py, pz = state.position_m
         vx, vy, vz = state.velocity_m_s
@@ -88,16 +98,16 @@ class LQR:
             evx, evy, evz,
             droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r,
         )
-        k0, k1, k2, k3 = self._k
-        u0 = f_norm - m * g - sum(k * v for k, v in zip(k0, e))
-        u1 = -sum(k * v for k, v in zip(k1, e))
-        u2 = -sum(k * v for k, v in zip(k2, e))
-        u3 = -sum(k * v for k, v in zip(k3, e))
+        u0, u1, u2, u3 = (
+            k[0] * e[0] + k[1] * e[1] + k[2] * e[2] + k[3] * e[3] + k[4] * e[4] + k[5] * e[5]
+            + k[6] * e[6] + k[7] * e[7] + k[8] * e[8] + k[9] * e[9] + k[10] * e[10] + k[11] * e[11]
+            for k in self._k
+        )
         p, q, r = state.body_rate_rad_s
         ixx, iyy, izz = af.inertia_kg_m2
-        # Euler-angle torques of the linear model to body torques: the model's Euler
-        # accelerations equal body accelerations at hover; add the gyroscopic term.
+        # The model's Euler accelerations equal body accelerations at hover; add the
+        # gyroscopic term the linearisation dropped.
         return Wrench(
-            max(m * g + u0, 0.0),
-            (u1 + (izz - iyy) * q * r, u2 + (ixx - izz) * p * r, u3 + (iyy - ixx) * p * q),
+            max(f_norm - u0, 0.0),
+            (-u1 + (izz - iyy) * q * r, -u2 + (ixx - izz) * p * r, -u3 + (iyy - ixx) * p * q),
         )
