@@ -93,7 +93,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     if args.json:
         keys = ("controller", "trajectory", "rmse_m", "max_err_m", "rmse_after_2s_m", "final_err_m",
                 "max_tilt_deg", "saturated_fraction", "sim_s", "wall_s", "exit_status")
-        print(json.dumps({k: metrics[k] for k in keys}))
+        record = {k: metrics[k] for k in keys}
+        # Strict JSON has no NaN: a metric with no samples (e.g. after 2 s of a 1 s run) is null.
+        record = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
+        print(json.dumps(record, allow_nan=False))
     return 0 if result.exit_status.name == "COMPLETE" else 1
 
 

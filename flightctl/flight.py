@@ -45,11 +45,8 @@ def load_setup(
         elif top in gains_data:
             gains_overrides.append(item)
         else:
-            raise ParamError(
-                "--set",
-                top,
-                f"no such parameter in {airframe_path} or {gains_path}",
-            )
+            known = ", ".join(sorted(map(str, [*airframe_data, *gains_data])))
+            raise ParamError("--set", top, f"no such parameter in {airframe_path} or {gains_path} (known: {known})")
     airframe = airframe_from_mapping(apply_overrides(airframe_data, airframe_overrides, str(airframe_path)), str(airframe_path))
     params = flight_params_from_mapping(apply_overrides(gains_data, gains_overrides, str(gains_path)), str(gains_path))
     return Setup(airframe, params)

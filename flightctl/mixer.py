@@ -56,7 +56,7 @@ class Mixer:
         f_max = self.max_rotor_thrust_n
         (t1, t2, t3, t4), (r1, r2, r3, r4), (p1, p2, p3, p4), (y1, y2, y3, y4) = self._columns
         saturated = False
-        if not math.isfinite(thrust + tx + ty + tz):
+        if not (math.isfinite(thrust) and math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tz)):
             # A non-finite request is a controller fault: command zero torque at the
             # requested (or zero) thrust rather than pass NaN to the motors.
             thrust = thrust if math.isfinite(thrust) else 0.0
@@ -65,7 +65,10 @@ class Mixer:
         # 1. roll/pitch part; scaled only if its spread alone exceeds the rotor range
         d1, d2, d3, d4 = r1 * tx + p1 * ty, r2 * tx + p2 * ty, r3 * tx + p3 * ty, r4 * tx + p4 * ty
         spread = max(d1, d2, d3, d4) - min(d1, d2, d3, d4)
-        if spread > f_max:
+        if not math.isfinite(spread):  # a finite but absurd torque overflowed
+            d1 = d2 = d3 = d4 = 0.0
+            saturated = True
+        elif spread > f_max:
             scale = f_max / spread
             d1, d2, d3, d4 = d1 * scale, d2 * scale, d3 * scale, d4 * scale
             saturated = True
@@ -91,10 +94,10 @@ class Mixer:
         # 4. final clip against rounding
         f1, f2, f3, f4 = b1 + y1 * yaw, b2 + y2 * yaw, b3 + y3 * yaw, b4 + y4 * yaw
         return (
-            (0.0 if f1 < 0.0 else f_max if f1 > f_max else f1),
-            (0.0 if f2 < 0.0 else f_max if f2 > f_max else f2),
-            (0.0 if f3 < 0.0 else f_max if f3 > f_max else f3),
-            (0.0 if f4 < 0.0 else f_max if f4 > f_max else f4),
+            (0.0 if not f1 > 0.0 else f_max if f1 > f_max else f1),
+            (0.0 if not f2 > 0.0 else f_max if f2 > f_max else f2),
+            (0.0 if not f3 > 0.0 else f_max if f3 > f_max else f3),
+            (0.0 if not f4 > 0.0 else f_max if f4 > f_max else f4),
         ), saturated
 
     def mix(self, wrench: Wrench) -> MotorCommand:

@@ -122,11 +122,11 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
 
 
 def _check_definite(section: Section, key: str, diag: tuple[float, ...], *, strict: bool) -> None:
-    eigenvalues = np.linalg.eigvalsh(np.diag(diag))
-    worst = int(np.argmin(eigenvalues))
-    if strict and not eigenvalues[worst] > 0.0:
+    # A diagonal matrix's eigenvalues are its entries: the smallest one decides.
+    worst = int(np.argmin(diag))
+    if strict and not diag[worst] > 0.0:
         raise section.error(key, f"R must be positive definite (entry {worst} is {diag[worst]:g})")
-    if not strict and eigenvalues[worst] < 0.0:
+    if not strict and diag[worst] < 0.0:
         raise section.error(key, f"Q must be positive semi-definite (entry {worst} is {diag[worst]:g})")
 
 

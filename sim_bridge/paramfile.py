@@ -10,6 +10,7 @@ the rule that was broken, e.g.::
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,23 @@ class ParamError(ValueError):
         super().__init__(f"{where}: {rule}")
 
 
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads YAML 1.2 floats: PyYAML (YAML 1.1) takes an unquoted ``1e-5``
+    (exponent, no dot) for a string. A quoted ``"1e-5"`` stays a string."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
+    list("-+0123456789."),
+)
+
+
+def parse_yaml(text: str) -> Any:
+    """Parse YAML text with the project's loader (safe, YAML 1.2 floats)."""
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader derives from SafeLoader
+
+
 def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
     """Read a YAML file whose top level must be a mapping."""
     source = str(path)
@@ -35,11 +53,21 @@ def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ParamError(source, "", f"cannot read file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ParamError(source, "", f"not valid YAML (not UTF-8 text at byte {exc.start})") from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "mark", None)
+        if mark is not None:
+            at = f" at line {mark.line + 1}, column {mark.column + 1}"
+        elif getattr(exc, "position", None) is not None:  # reader errors: bad characters
+            pos = exc.position
+            line = text.count("\n", 0, pos) + 1
+            column = pos - (text.rfind("\n", 0, pos) + 1) + 1
+            at = f" at line {line}, column {column} (a character YAML does not allow)"
+        else:
+            at = ""
         raise ParamError(source, "", f"not valid YAML{at}") from None
     if not isinstance(data, dict):
         raise ParamError(source, "", "top level must be a mapping of keys to values")
@@ -58,14 +86,14 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str], source: str)
         dotted, _, raw = item.partition("=")
         dotted = dotted.strip()
         try:
-            value = yaml.safe_load(raw)
+            value = parse_yaml(raw)
         except yaml.YAMLError:
             raise ParamError(source, dotted, f"cannot parse override value {raw!r}") from None
         parts = dotted.split(".")
         node: Any = result
         for depth, part in enumerate(parts):
             if not isinstance(node, dict) or part not in node:
-                known = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a mapping)"
+                known = ", ".join(sorted(map(str, node))) if isinstance(node, dict) else "(not a mapping)"
                 prefix = ".".join(parts[: depth + 1])
                 raise ParamError(source, prefix, f"no such parameter to override (known here: {known})")
             if depth == len(parts) - 1:
@@ -175,6 +203,6 @@ class Section:
         return Section(self.source, value, f"{self._key(key)}.")
 
     def finish(self) -> None:
-        unknown = sorted(set(self._data) - self._used)
+        unknown = sorted((set(self._data) - self._used), key=str)
         if unknown:
-            raise self.error(unknown[0], "unknown key (check the spelling; see params/ for the schema)")
+            raise self.error(str(unknown[0]), "unknown key (check the spelling; see params/ for the schema)")

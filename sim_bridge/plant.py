@@ -128,7 +128,10 @@ class Quadrotor:
         self._steps = 0
         self.status = ExitStatus.RUNNING
         self._thrust_n = self.airframe.thrust_coefficient_n_s2 * sum(x * x for x in w)
-        self._on_ground = self.ground_z_m is not None and self._s[2] <= self.ground_z_m
+        lift_n = self._thrust_n * (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
+        self._on_ground = (
+            self.ground_z_m is not None and self._s[2] <= self.ground_z_m and lift_n < self.airframe.weight_n
+        )
 
     @property
     def state(self) -> PlantState:
@@ -287,14 +290,17 @@ class Quadrotor:
             r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4),
             e1, e2, e3, e4,
         ]
-        self._steps += 1
-        self.t_s = self._t0_s + self._steps * h
         # Renormalise the quaternion (RK4 does not preserve the unit norm exactly).
-        # A NaN or infinity anywhere makes the sum non-finite.
+        # A NaN or infinity anywhere makes the plain sum non-finite (it never raises); only
+        # then is each element checked, since a huge finite state also overflows the sum.
         qn = math.sqrt(s[6] * s[6] + s[7] * s[7] + s[8] * s[8] + s[9] * s[9])
-        if not (qn > 0.0 and math.isfinite(math.fsum(s) + qn)):
+        if not (qn > 0.0 and math.isfinite(qn)) or (
+            not math.isfinite(sum(s)) and not all(map(math.isfinite, s))
+        ):
             self.status = ExitStatus.NONFINITE
             return self.status
+        self._steps += 1
+        self.t_s = self._t0_s + self._steps * h
         s[6] /= qn
         s[7] /= qn
         s[8] /= qn

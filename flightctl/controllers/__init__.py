@@ -42,6 +42,7 @@ def make_controller(name: str, airframe: Airframe, params: "FlightParams") -> Co
             discrete=w.discrete,
             rate_hz=rates.attitude_hz,
             max_position_error_m=w.max_position_error_m,
+            tilt_max_rad=params.tilt_max_rad,
         )
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 

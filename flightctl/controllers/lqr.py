@@ -11,9 +11,15 @@ The reference state is flat: attitude from the reference acceleration and yaw, E
 from the reference jerk, nominal thrust ``m |a_ref + g e_z|``. Seed 001 tracks the same way
 ("u = -K e + u_des"), with the hover gain.
 
-The linear model is only valid near hover, so the position error fed to the gain is
-clamped (``max_position_error_m``), as PX4 clamps its position error: a far-away target
-becomes a bounded approach, not a flip.
+The linear model is only valid near hover, so three guards keep the nonlinear vehicle where
+the gain was designed:
+
+* the position error fed to the gain is clamped (``max_position_error_m``), as PX4 clamps
+  its position error: a far-away target becomes a bounded approach, not a flip;
+* the translational part of the roll and pitch torques is an attitude offset; reference
+  attitude plus offset is kept inside the tilt cone (``tilt_max_rad``);
+* the thrust keeps its vertical part as the vehicle tilts and fades to zero past 90
+  degrees, so an inverted vehicle rights itself before it climbs.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ class LQR:
         discrete: bool = False,
         rate_hz: float = 500.0,
         max_position_error_m: float = 1.0,
+        tilt_max_rad: float = math.radians(35.0),
     ) -> None:
         self.airframe = airframe
         a, b = hover_linearization(airframe)
@@ -51,14 +58,17 @@ class LQR:
         self.gain_matrix = k
         self._k = tuple(tuple(float(v) for v in row) for row in k)
         self.max_position_error_m = max_position_error_m
+        self.tilt_max_rad = tilt_max_rad
+        self._roll_gain = float(k[1, 3])  # roll torque per rad of roll error
+        self._pitch_gain = float(k[2, 4])
         self._cached_reference: Reference | None = None
-        self._cached_nominal: tuple[float, tuple[float, ...]] = (0.0, ())
+        self._cached_nominal: tuple[float, float, tuple[float, ...]] = (0.0, 1.0, ())
 
     def reset(self) -> None:
         pass
 
-    def _reference_state(self, reference: Reference) -> tuple[float, tuple[float, ...]]:
-        """Nominal thrust and (attitude, Euler rate) reference from the flat outputs."""
+    def _reference_state(self, reference: Reference) -> tuple[float, float, tuple[float, ...]]:
+        """Nominal thrust, its vertical fraction and the (attitude, Euler rate) reference."""
         if reference is self._cached_reference:
             return self._cached_nominal
         m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
@@ -68,13 +78,13 @@ class LQR:
         rates_ref = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
         angles, euler_rates = euler_angles_and_rates(q_ref, rates_ref)
         self._cached_reference = reference
-        self._cached_nominal = (f_norm, (*angles, *euler_rates))
+        self._cached_nominal = (f_norm, b3[2], (*angles, *euler_rates))
         return self._cached_nominal
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         af = self.airframe
         m, g = af.mass_kg, af.gravity_m_s2
-        f_norm, (roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r) = self._reference_state(reference)
+        f_norm, cos_tilt_ref, (roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r) = self._reference_state(reference)
         (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
         px, py, pz = state.position_m
         vx, vy, vz = state.velocity_m_s
@@ -98,16 +108,32 @@ class LQR:
             evx, evy, evz,
             droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r,
         )
-        u0, u1, u2, u3 = (
-            k[0] * e[0] + k[1] * e[1] + k[2] * e[2] + k[3] * e[3] + k[4] * e[4] + k[5] * e[5]
-            + k[6] * e[6] + k[7] * e[7] + k[8] * e[8] + k[9] * e[9] + k[10] * e[10] + k[11] * e[11]
-            for k in self._k
-        )
+        # Each input splits into a translational part (position and velocity errors) and
+        # a rotational part (angle and rate errors).
+        t0, t1, t2, t3 = (k[0] * e[0] + k[1] * e[1] + k[2] * e[2] + k[6] * e[6] + k[7] * e[7] + k[8] * e[8] for k in self._k)
+        r0, r1, r2, r3 = (k[3] * e[3] + k[4] * e[4] + k[5] * e[5] + k[9] * e[9] + k[10] * e[10] + k[11] * e[11] for k in self._k)
+        if self._roll_gain > 0.0 and self._pitch_gain > 0.0:
+            # Tilt limit: the translational part of the roll/pitch torque acts as an attitude
+            # offset (t / K_angle); keep reference attitude plus offset inside the cone.
+            roll_des = roll_r - t1 / self._roll_gain
+            pitch_des = pitch_r - t2 / self._pitch_gain
+            tilt_des = math.hypot(roll_des, pitch_des)
+            if tilt_des > self.tilt_max_rad:
+                scale = self.tilt_max_rad / tilt_des
+                t1 = (roll_r - roll_des * scale) * self._roll_gain
+                t2 = (pitch_r - pitch_des * scale) * self._pitch_gain
+        u0, u1, u2, u3 = t0 + r0, t1 + r1, t2 + r2, t3 + r3
         p, q, r = state.body_rate_rad_s
         ixx, iyy, izz = af.inertia_kg_m2
         # The model's Euler accelerations equal body accelerations at hover; add the
         # gyroscopic term the linearisation dropped.
+        # The linear model's thrust acts vertically. Keep its vertical part as the vehicle
+        # tilts (T / cos tilt, as seed 000 eq. 1), fading to zero thrust past 90 degrees so an
+        # inverted vehicle rights itself instead of driving itself down.
+        qx, qy = state.attitude_q[1], state.attitude_q[2]
+        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+        tilt_gain = cos_tilt / cos_tilt_ref if cos_tilt > 0.0 else 0.0
         return Wrench(
-            max(f_norm - u0, 0.0),
+            max((f_norm - u0) * tilt_gain, 0.0),
             (-u1 + (izz - iyy) * q * r, -u2 + (ixx - izz) * p * r, -u3 + (iyy - ixx) * p * q),
         )
