@@ -44,6 +44,15 @@ class LQRWeights:
 
 
 @dataclass(frozen=True)
+class IntegralGains:
+    """Integral action shared by every controller (:mod:`flightctl.controllers.integral`)."""
+
+    ki: tuple[float, ...]  # per axis x y z, 1/s^3
+    limit_m_s2: float
+    engage_error_m: float
+
+
+@dataclass(frozen=True)
 class FlightParams:
     rates: Rates
     tilt_max_rad: float
@@ -52,6 +61,7 @@ class FlightParams:
     pd_attitude: AttitudeGains
     luukkonen: LuukkonenGains
     lqr: LQRWeights
+    integral: IntegralGains
     source: str
 
 
@@ -80,11 +90,17 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
     position_gains = PositionGains(
         kp=pd.vector("position_kp", 3, ge=0.0),
         kd=pd.vector("position_kd", 3, ge=0.0),
-        ki=pd.vector("position_ki", 3, ge=0.0),
-        integral_limit_m_s2=pd.number("integral_limit_m_s2", ge=0.0),
     )
     attitude_gains = AttitudeGains(kp=pd.vector("attitude_kp", 3, ge=0.0), kd=pd.vector("attitude_kd", 3, ge=0.0))
     pd.finish()
+
+    it = s.section("integral")
+    integral = IntegralGains(
+        ki=it.vector("ki", 3, ge=0.0),
+        limit_m_s2=it.number("limit_m_s2", ge=0.0),
+        engage_error_m=it.number("engage_error_m", ge=0.0),
+    )
+    it.finish()
 
     lk = s.section("luukkonen_pd")
     luukkonen = LuukkonenGains(
@@ -117,6 +133,7 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
         pd_attitude=attitude_gains,
         luukkonen=luukkonen,
         lqr=weights,
+        integral=integral,
         source=source,
     )
 

@@ -14,27 +14,36 @@ motor_lag_compensation:
   # 0 disables. Ineffective (pass-through) when the airframe's motor is already faster.
   effective_time_constant_s: 0.015
 
+integral:              # integral action for every controller (flightctl.controllers.integral)
+  ki: [0.0, 0.0, 15.0]   # 1/s^3 per axis x y z; z only: carries weight errors (mass +20 % costs ~16 cm without it); 15 < Kd_z Kp_z of every controller (LQR equivalent 5.9 * 12 = 71) keeps z stable
+  limit_m_s2: 3.0                   # anti-windup clamp on the integral's acceleration (~30 % of g)
+  engage_error_m: 0.3               # integral separation: integrate only within this position error
+
 pd:                    # cascaded PD (seed 001 structure)
   position_kp: [17.0, 17.0, 12.0]   # 1/s^2: seed 001 table 2, kept exactly
   position_kd: [16.4, 16.4, 10.0]   # 1/s:   seed 001 table 2, kept exactly
-  position_ki: [0.0, 0.0, 0.0]      # 1/s^3: off, as in the seeds (integral windup, seed 000); anti-windup when on
-  integral_limit_m_s2: 2.0
   # Attitude: seed 001 table 3 (30/30/20, 15/15/18) sits below its own position loop and
   # cannot fly (README "Why the seed 001 table diverges"). These put the attitude loop
   # well above the position loop: roll/pitch natural frequency 22 rad/s.
   attitude_kp: [484.0, 484.0, 100.0]  # 1/s^2
   attitude_kd: [40.0, 40.0, 20.0]     # 1/s
 
-luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); our tuning for the Crazyflie
-  position_kp: [17.0, 17.0, 12.0]   # 1/s^2
-  position_kd: [16.4, 16.4, 10.0]   # 1/s
-  position_kdd: [1.0, 1.0, 1.0]     # acceleration feed-forward weight
-  attitude_kp: [484.0, 484.0, 100.0]
-  attitude_kd: [40.0, 40.0, 20.0]
+luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); the seeds give no Crazyflie gains, these are ours
+  position_kp: [30.0, 30.0, 20.0]   # 1/s^2
+  position_kd: [11.0, 11.0, 9.0]    # 1/s
+  position_kdd: [1.0, 1.0, 1.0]     # acceleration feed-forward weight (seed's K_DD)
+  attitude_kp: [900.0, 900.0, 100.0]  # 1/s^2, Euler-angle PD
+  attitude_kd: [60.0, 60.0, 20.0]     # 1/s
 
 lqr:                   # LQR on the hover linearisation (seed 000 eq. 4)
   # State weights in seed 000 order: x y z roll pitch yaw vx vy vz roll_rate pitch_rate yaw_rate.
-  q_diag: [5.0e-5, 5.0e-5, 0.013, 3.3e-5, 3.3e-5, 8.4e-6, 1.6e-5, 1.6e-5, 0.001, 1.0e-7, 1.0e-7, 5.0e-8]
+  # Chosen (Bryson-style, then tuned in simulation over motor lags 0.005-0.072 s) against the
+  # seed's R: with R = 1 on torques of ~1e-5 N m, angle weights ~1e-5 and rate weights ~1e-7
+  # put the attitude loop near 20-30 rad/s. The rate weights are raised (K_rate / K_angle
+  # 0.065 s) until a large-angle recovery survives the slowest motor (0.072 s): when the
+  # rotors saturate the lag compensation can do nothing and a stiffer loop limit-cycles.
+  # Position ~3-4 rad/s, well damped (1 m step: no overshoot, 2 % settling ~0.9 s).
+  q_diag: [8.0e-4, 8.0e-4, 0.013, 1.6e-5, 1.6e-5, 8.4e-6, 1.6e-5, 1.6e-5, 0.001, 3.0e-7, 3.0e-7, 5.0e-8]
   r_diag: [0.1, 1.0, 1.0, 1.0]      # seed 001 R = diag(0.1, 1, 1, 1), kept exactly
   discrete: false                   # true: dlqr at the attitude rate (seed 001's discrete form)
   max_position_error_m: 1.0         # position error clamp keeping the linear model valid

@@ -229,7 +229,7 @@ GAINS_CASES = [
     ("bool-for-tilt", set_("tilt_max_deg", True), "tilt_max_deg", ["must be a number", "bool"]),
     ("string-for-tilt", set_("tilt_max_deg", "steep"), "tilt_max_deg", ["must be a number"]),
     ("nan-tilt", set_("tilt_max_deg", math.nan), "tilt_max_deg", ["must be finite"]),
-    ("inf-integral-limit", set_("pd.integral_limit_m_s2", math.inf), "pd.integral_limit_m_s2", ["must be finite"]),
+    ("inf-integral-limit", set_("integral.limit_m_s2", math.inf), "integral.limit_m_s2", ["must be finite"]),
     ("tilt-90", set_("tilt_max_deg", 90.0), "tilt_max_deg", ["must be < 90"]),
     ("number-for-section", set_("pd", 1.0), "pd", ["must be a mapping"]),
     ("string-for-bool", set_("lqr.discrete", "maybe"), "lqr.discrete", ["must be true or false"]),
@@ -426,7 +426,8 @@ def test_exponent_without_dot_is_a_number(tmp_path):
 
 def test_exponent_without_dot_in_a_vector(tmp_path):
     text = Path(DEFAULT_GAINS_PATH).read_text(encoding="utf-8")
-    text = text.replace("q_diag: [5.0e-5, 5.0e-5,", "q_diag: [5e-5, 5E-5,")
+    text, count = re.subn(r"q_diag: \[[^,]+, [^,]+,", "q_diag: [5e-5, 5E-5,", text)
+    assert count == 1
     path = tmp_path / "exp_gains.yaml"
     path.write_text(text, encoding="utf-8")
     assert yaml.safe_load(text)["lqr"]["q_diag"][:2] == ["5e-5", "5E-5"]
@@ -517,7 +518,7 @@ def test_override_unknown_nested_key_lists_known_keys():
         apply_overrides(GAINS, ["pd.attitude_kpp=[1,2,3]"], "gains.yaml")
     assert_param_error(info.value, "gains.yaml", "pd.attitude_kpp", "no such parameter to override")
     assert "attitude_kp, attitude_kd" not in info.value.rule  # sorted, not file order
-    for key in ("attitude_kd", "attitude_kp", "position_kp", "integral_limit_m_s2"):
+    for key in ("attitude_kd", "attitude_kp", "position_kp", "position_kd"):
         assert key in info.value.rule
 
 

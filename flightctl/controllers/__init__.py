@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from flightctl.controllers.base import Controller
+from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
 from flightctl.controllers.luukkonen import LuukkonenPD
 from flightctl.controllers.pd import CascadedPD
@@ -20,7 +21,16 @@ CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
 
 
 def make_controller(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
-    """Build controller ``name`` for the airframe model, with gains and rates from ``params``."""
+    """Build controller ``name`` for the airframe model, with gains and rates from ``params``,
+    wrapped in integral action when any integral gain is non-zero."""
+    controller = _make_bare(name, airframe, params)
+    gains = params.integral
+    if any(gains.ki):
+        return IntegralAction(controller, gains.ki, limit_m_s2=gains.limit_m_s2, engage_error_m=gains.engage_error_m)
+    return controller
+
+
+def _make_bare(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
     rates = params.rates
     if name == "pd":
         return CascadedPD(

@@ -59,6 +59,7 @@ class LQR:
         self._k = tuple(tuple(float(v) for v in row) for row in k)
         self.max_position_error_m = max_position_error_m
         self.tilt_max_rad = tilt_max_rad
+        self._cos_tilt_max = math.cos(tilt_max_rad)
         self._roll_gain = float(k[1, 3])  # roll torque per rad of roll error
         self._pitch_gain = float(k[2, 4])
         self._cached_reference: Reference | None = None
@@ -132,7 +133,7 @@ class LQR:
         # inverted vehicle rights itself instead of driving itself down.
         qx, qy = state.attitude_q[1], state.attitude_q[2]
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-        tilt_gain = cos_tilt / cos_tilt_ref if cos_tilt > 0.0 else 0.0
+        tilt_gain = cos_tilt_ref * cos_tilt / max(cos_tilt * cos_tilt, self._cos_tilt_max**2) if cos_tilt > 0.0 else 0.0
         return Wrench(
             max((f_norm - u0) * tilt_gain, 0.0),
             (-u1 + (izz - iyy) * q * r, -u2 + (ixx - izz) * p * r, -u3 + (iyy - ixx) * p * q),

@@ -2,7 +2,7 @@
 
 Position loop (seed 001 sec. 2.1.3), at the position rate::
 
-    acc_cmd = Kp (p_des - p) + Kd (v_des - v) + a_des  [+ Ki integral, optional]
+    acc_cmd = Kp (p_des - p) + Kd (v_des - v) + a_des
     F_des   = m (acc_cmd + g e_z)                      (limited to a tilt cone)
 
 The attitude target points body z along ``F_des`` with the reference yaw; the collective
@@ -37,12 +37,11 @@ from sim_bridge.rotation import IDENTITY_Q, Vec3
 
 @dataclass(frozen=True)
 class PositionGains:
-    """Per-axis (x, y, z) gains of the position loop, 1/s^2 and 1/s (and 1/s^3 for ki)."""
+    """Per-axis (x, y, z) gains of the position loop, 1/s^2 and 1/s (integral action:
+    :mod:`flightctl.controllers.integral`)."""
 
     kp: Vec3
     kd: Vec3
-    ki: Vec3 = (0.0, 0.0, 0.0)
-    integral_limit_m_s2: float = 2.0  # anti-windup clamp on the integral's acceleration
 
 
 @dataclass(frozen=True)
@@ -99,13 +98,12 @@ class PositionPD:
         self.reset()
 
     def reset(self) -> None:
-        self._integral = [0.0, 0.0, 0.0]
         self.limited = False
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> AttitudeTarget:
         m = self.airframe.mass_kg
         g = self.airframe.gravity_m_s2
-        kp, kd, ki = self.gains.kp, self.gains.kd, self.gains.ki
+        kp, kd = self.gains.kp, self.gains.kd
         px, py, pz = state.position_m
         vx, vy, vz = state.velocity_m_s
         ax, ay, az = reference.acceleration_m_s2
@@ -119,17 +117,10 @@ class PositionPD:
         else:
             rvx, rvy, rvz = reference.velocity_m_s
             ev = (rvx - vx, rvy - vy, rvz - vz)
-        integral = self._integral
-        acc = [kp[i] * ep[i] + kd[i] * ev[i] + integral[i] for i in range(3)]
-        fx, fy, fz = m * (acc[0] + ax), m * (acc[1] + ay), m * (acc[2] + az + g)
-        fx, fy, fz, limited = limit_tilt(fx, fy, fz, self.tilt_max_rad, self.min_thrust_n)
-        self.limited = limited
-        if not limited and reference.position_m is not None:
-            # Conditional integration: an integral never grows while the demand is clipped.
-            lim = self.gains.integral_limit_m_s2
-            for i in range(3):
-                if ki[i] != 0.0:
-                    integral[i] = min(max(integral[i] + ki[i] * ep[i] * self.dt_s, -lim), lim)
+        fx = m * (kp[0] * ep[0] + kd[0] * ev[0] + ax)
+        fy = m * (kp[1] * ep[1] + kd[1] * ev[1] + ay)
+        fz = m * (kp[2] * ep[2] + kd[2] * ev[2] + az + g)
+        fx, fy, fz, self.limited = limit_tilt(fx, fy, fz, self.tilt_max_rad, self.min_thrust_n)
         q_des, b1, b2, b3, f_norm = thrust_vector_attitude(fx, fy, fz, reference.yaw_rad)
         # Collective thrust: the desired force projected on the current body z axis.
         qw, qx, qy, qz = state.attitude_q

@@ -1,0 +1,64 @@
+"""Integral action for any controller, with anti-windup.
+
+Seed 000 drops the integral term of PID "due to problems that might arise with its
+implementation such as integral windup". Without it, any unmodelled constant force (a
+heavier vehicle, a steady wind) leaves a steady position error: 20 % extra mass costs the
+seed 001 z gain ~16 cm of altitude. This wrapper adds the integral to every controller
+the same way: as extra reference acceleration ``a_i = Ki * integral(p_ref - p) dt``, which
+each controller already turns into thrust and attitude through its acceleration
+feed-forward. Anti-windup:
+
+* the integral only runs while the position error is within ``engage_error_m`` (integral
+  separation: a large transient is the proportional term's job, not the integral's);
+* each axis of ``a_i`` is clamped to ``limit_m_s2``;
+* it only runs while a position reference is set.
+"""
+
+from __future__ import annotations
+
+import math
+
+from flightctl.controllers.base import Controller
+from flightctl.types import Reference, VehicleState, Wrench
+from sim_bridge.rotation import Vec3
+
+
+class IntegralAction:
+    """``Controller`` wrapper adding integral action through the reference acceleration."""
+
+    def __init__(self, controller: Controller, ki: Vec3, *, limit_m_s2: float, engage_error_m: float) -> None:
+        self.inner = controller
+        self.name = controller.name
+        self.ki = ki
+        self.limit_m_s2 = limit_m_s2
+        self.engage_error_m = engage_error_m
+        self.reset()
+
+    def __getattr__(self, item: str):  # expose the wrapped controller's parts (e.g. .attitude)
+        return getattr(self.inner, item)
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.acceleration_m_s2 = (0.0, 0.0, 0.0)
+        self._t_prev: float | None = None
+
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        dt = 0.0 if self._t_prev is None else t_s - self._t_prev
+        self._t_prev = t_s
+        if reference.position_m is not None and dt > 0.0:
+            rx, ry, rz = reference.position_m
+            px, py, pz = state.position_m
+            ex, ey, ez = rx - px, ry - py, rz - pz
+            if math.sqrt(ex * ex + ey * ey + ez * ez) <= self.engage_error_m:
+                lim = self.limit_m_s2
+                (kx, ky, kz), (ax, ay, az) = self.ki, self.acceleration_m_s2
+                self.acceleration_m_s2 = (
+                    min(max(ax + kx * ex * dt, -lim), lim),
+                    min(max(ay + ky * ey * dt, -lim), lim),
+                    min(max(az + kz * ez * dt, -lim), lim),
+                )
+        ix, iy, iz = self.acceleration_m_s2
+        if ix or iy or iz:
+            ax, ay, az = reference.acceleration_m_s2
+            reference = reference._replace(acceleration_m_s2=(ax + ix, ay + iy, az + iz))
+        return self.inner.update(t_s, state, reference)
