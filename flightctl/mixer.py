@@ -80,16 +80,18 @@ class Mixer:
         elif thrust > hi:
             thrust, saturated = hi, True
         b1, b2, b3, b4 = t1 * thrust + d1, t2 * thrust + d2, t3 * thrust + d3, t4 * thrust + d4
-        # 3. largest yaw fraction that still fits
+        # 3. largest yaw fraction that still fits (unrolled over the rotors)
         alpha = 1.0
-        for base, y in ((b1, y1 * tz), (b2, y2 * tz), (b3, y3 * tz), (b4, y4 * tz)):
-            if y > 0.0 and base + y > f_max:
-                alpha = min(alpha, (f_max - base) / y)
-            elif y < 0.0 and base + y < 0.0:
-                alpha = min(alpha, -base / y)
-        if alpha < 1.0:
-            alpha = max(alpha, 0.0)
-            saturated = True
+        if tz != 0.0:
+            for base, y in ((b1, y1 * tz), (b2, y2 * tz), (b3, y3 * tz), (b4, y4 * tz)):
+                if y > 0.0:
+                    if base + y > f_max:
+                        alpha = min(alpha, (f_max - base) / y)
+                elif base + y < 0.0:
+                    alpha = min(alpha, -base / y)
+            if alpha < 1.0:
+                alpha = max(alpha, 0.0)
+                saturated = True
         yaw = alpha * tz
         # 4. final clip against rounding
         f1, f2, f3, f4 = b1 + y1 * yaw, b2 + y2 * yaw, b3 + y3 * yaw, b4 + y4 * yaw

@@ -237,3 +237,13 @@ def test_without_motor_lag_compensation_pd_loses_the_vehicle_at_0072s():
     setup = load_setup(overrides=["motor_time_constant_s=0.072", "motor_lag_compensation.effective_time_constant_s=0"])
     m = fly("pd", "circle", setup=setup).metrics()
     assert m["exit_status"] != "complete" or m["rmse_m"] > 0.1
+
+
+@pytest.mark.parametrize("tau_s", MOTOR_TAUS_S)
+def test_cascaded_pd_recovers_from_upside_down(tau_s):
+    """The PD's quaternion attitude error has no gimbal singularity: it rights itself from a
+    180 deg roll with either motor model and returns to the hover point."""
+    result = fly("pd", "hover", setup=setup_for(tau_s),
+                 initial_attitude_q=quat_from_euler(math.radians(180.0), 0.0, 0.0), duration_s=6.0)
+    assert result.exit_status.name == "COMPLETE"
+    assert result.position_error_m[-1] < 0.01

@@ -59,6 +59,6 @@ class IntegralAction:
                 )
         ix, iy, iz = self.acceleration_m_s2
         if ix or iy or iz:
-            ax, ay, az = reference.acceleration_m_s2
-            reference = reference._replace(acceleration_m_s2=(ax + ix, ay + iy, az + iz))
+            p, v, (ax, ay, az), j, s, yaw, yaw_rate, yaw_accel = reference
+            reference = Reference(p, v, (ax + ix, ay + iy, az + iz), j, s, yaw, yaw_rate, yaw_accel)
         return self.inner.update(t_s, state, reference)

@@ -1,0 +1,70 @@
+"""Speed of the flight core: plant step, controller tick (with mixer), in-process real-time factor.
+
+Run: python benchmarks/bench_core.py
+Prints medians and p99s measured in one run, so the figures can be compared side by side.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import statistics
+import time
+
+from flightctl.flight import build_pipeline, fly, load_setup
+from flightctl.trajectories import make_trajectory
+from flightctl.types import VehicleState
+from sim_bridge.plant import Quadrotor
+
+CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
+BATCH = 50  # calls per timed batch: perf_counter's own cost (~50 ns) stays below 1 %
+
+
+def per_call_us(fn, batches: int = 400) -> tuple[float, float]:
+    """Median and p99 of the per-call time (us), timed in batches of BATCH calls."""
+    clock = time.perf_counter
+    samples = []
+    for _ in range(batches):
+        t0 = clock()
+        for _ in range(BATCH):
+            fn()
+        samples.append((clock() - t0) / BATCH * 1e6)
+    samples.sort()
+    return statistics.median(samples), samples[int(0.99 * (len(samples) - 1))]
+
+
+def main() -> None:
+    for tau in (0.005, 0.072):
+        setup = load_setup(overrides=[f"motor_time_constant_s={tau}"])
+        print(f"== motor time constant {tau} s ==")
+        plant = Quadrotor(setup.airframe)
+        hover = (setup.airframe.hover_rotor_speed_rad_s,) * 4
+        plant.reset((0.0, 0.0, 1.0))
+        med, p99 = per_call_us(lambda: plant.step(hover))
+        print(f"plant RK4 step (1 kHz)               median {med:6.2f} us   p99 {p99:6.2f} us")
+        ref = make_trajectory("circle").reference(3.3)
+        s = plant.state
+        state = VehicleState(s.position_m, s.velocity_m_s, s.attitude_q, s.body_rate_rad_s)
+        for name in CONTROLLERS:
+            pipeline = build_pipeline(name, setup.airframe, setup.params)
+            clock = [0.0]
+
+            def tick() -> None:
+                clock[0] += 0.002
+                pipeline.step(clock[0], state, ref)
+
+            med, p99 = per_call_us(tick)
+            print(f"{name:13s} tick + mixer + lag (500 Hz)  median {med:6.2f} us   p99 {p99:6.2f} us")
+        for name in CONTROLLERS:
+            factors = []
+            for _ in range(3):
+                result = fly(name, "circle", setup=setup)
+                factors.append(result.sim_s / result.wall_s)
+            print(f"{name:13s} in-process circle, 12 s      {statistics.median(factors):5.0f}x real time "
+                  f"(median of 3; 1 kHz physics, 500/100 Hz loops)")
+
+
+if __name__ == "__main__":
+    main()
