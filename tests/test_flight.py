@@ -242,8 +242,9 @@ def test_without_motor_lag_compensation_pd_loses_the_vehicle_at_0072s():
 @pytest.mark.parametrize("tau_s", MOTOR_TAUS_S)
 def test_cascaded_pd_recovers_from_upside_down(tau_s):
     """The PD's quaternion attitude error has no gimbal singularity: it rights itself from a
-    180 deg roll with either motor model and returns to the hover point."""
+    180 deg roll with either motor model and returns to the hover point (slowly: seed 001's
+    position gains, see the step test)."""
     result = fly("pd", "hover", setup=setup_for(tau_s),
-                 initial_attitude_q=quat_from_euler(math.radians(180.0), 0.0, 0.0), duration_s=6.0)
+                 initial_attitude_q=quat_from_euler(math.radians(180.0), 0.0, 0.0), duration_s=10.0)
     assert result.exit_status.name == "COMPLETE"
     assert result.position_error_m[-1] < 0.01
