@@ -1,0 +1,57 @@
+"""The wire edge's frame conversions: MAVLink NED / FRD <-> internal ENU / FLU.
+
+Inside flightctl and sim_bridge the world frame is ENU (x east, y north, z up) and the body
+frame FLU (x forward, y left, z up); see :mod:`sim_bridge.rotation`. MAVLink's local frame
+is NED (x north, y east, z down) and its body frame FRD. Every process converts exactly
+once, where a MAVLink message is built or parsed, with these functions.
+
+Both changes of frame are 180-degree rotations, so each map is its own inverse:
+
+* world: ``ENU <-> NED`` swaps x and y and negates z;
+* body:  ``FLU <-> FRD`` negates y and z;
+* attitude ``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu``;
+* yaw (heading) ``psi_ned = pi/2 - psi_enu``: NED yaw is clockwise from north, ENU yaw
+  counter-clockwise from east.
+"""
+
+from __future__ import annotations
+
+import math
+
+from sim_bridge.rotation import Quat, Vec3, quat_multiply, wrap_pi
+
+_S = math.sqrt(0.5)
+# Rotation taking NED coordinates to ENU: 180 deg about the axis (1, 1, 0)/sqrt(2).
+_Q_ENU_NED: Quat = (0.0, _S, _S, 0.0)
+# Rotation taking FRD coordinates to FLU (and back): 180 deg about x.
+_Q_FLU_FRD: Quat = (0.0, 1.0, 0.0, 0.0)
+
+
+def world_vector(v: Vec3) -> Vec3:
+    """A world vector from NED to ENU, or from ENU to NED (the map is an involution)."""
+    return (v[1], v[0], -v[2])
+
+
+def body_vector(v: Vec3) -> Vec3:
+    """A body vector from FRD to FLU, or from FLU to FRD."""
+    return (v[0], -v[1], -v[2])
+
+
+def attitude_ned_from_enu(q_enu_flu: Quat) -> Quat:
+    """``q_ned_frd`` (FRD body to NED world) from ``q_enu_flu``, with w >= 0."""
+    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_enu_flu), _Q_FLU_FRD)
+    return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+
+
+def attitude_enu_from_ned(q_ned_frd: Quat) -> Quat:
+    """``q_enu_flu`` (FLU body to ENU world) from ``q_ned_frd``, with w >= 0."""
+    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_ned_frd), _Q_FLU_FRD)
+    return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+
+
+def yaw_ned_from_enu(yaw_enu_rad: float) -> float:
+    return wrap_pi(0.5 * math.pi - yaw_enu_rad)
+
+
+def yaw_enu_from_ned(yaw_ned_rad: float) -> float:
+    return wrap_pi(0.5 * math.pi - yaw_ned_rad)
