@@ -37,8 +37,10 @@ class RateDivider:
     """Fires every ``1/rate_hz`` seconds of controller time (with a half-tick tolerance)."""
 
     def __init__(self, rate_hz: float, tick_hz: float) -> None:
+        if not (rate_hz > 0 and tick_hz > 0):
+            raise ValueError(f"loop rates must be positive (got {rate_hz} Hz in {tick_hz} Hz)")
         ratio = tick_hz / rate_hz
-        if rate_hz <= 0 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"loop rate {rate_hz} Hz must divide the tick rate {tick_hz} Hz")
         self.period_s = 1.0 / rate_hz
         self._tolerance_s = 0.5 / tick_hz

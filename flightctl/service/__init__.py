@@ -1,0 +1,1 @@
+"""The MAVLink offboard service: commander (pure logic), MAVLink edge and asyncio daemon."""

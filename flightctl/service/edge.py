@@ -1,0 +1,155 @@
+"""The MAVLink edge: decoded MAVLink fields <-> internal typed values.
+
+Every NED/FRD quantity crosses into ENU/FLU here, once, through :mod:`sim_bridge.frames`.
+Functions take and return plain values so they can be tested without sockets.
+"""
+
+from __future__ import annotations
+
+import math
+
+from flightctl.types import AttitudeTarget, Reference, VehicleState
+from sim_bridge.frames import attitude_enu_from_ned, attitude_ned_from_enu, body_vector, world_vector, yaw_enu_from_ned
+from sim_bridge.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
+IGNORE_POSITION = 0b111
+IGNORE_VELOCITY = 0b111 << 3
+IGNORE_ACCELERATION = 0b111 << 6
+FORCE_SET = 1 << 9
+IGNORE_YAW = 1 << 10
+IGNORE_YAW_RATE = 1 << 11
+FRAME_LOCAL_NED = 1
+FRAME_BODY_NED = 8
+# SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK)
+IGNORE_BODY_RATES = 0b111
+IGNORE_THRUST = 1 << 6
+IGNORE_ATTITUDE = 1 << 7
+
+
+class SetpointError(ValueError):
+    """A setpoint the vehicle refuses; the text goes out as STATUSTEXT."""
+
+
+def state_from_odometry(x: float, y: float, z: float, q: tuple[float, ...], v_frd: Vec3, rates_frd: Vec3) -> VehicleState:
+    """VehicleState (ENU/FLU) from ODOMETRY in LOCAL_NED with body-FRD velocity and rates."""
+    q_ned = quat_normalize((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+    v_ned = rotate(q_ned, v_frd)
+    return VehicleState(
+        world_vector((x, y, z)),
+        world_vector(v_ned),
+        attitude_enu_from_ned(q_ned),
+        body_vector(rates_frd),
+    )
+
+
+def _group(values: Vec3, mask: int, bits: int, name: str) -> Vec3 | None:
+    ignored = mask & bits
+    if ignored == bits:
+        return None
+    if ignored:
+        raise SetpointError(f"setpoint refused: partial {name} mask (set all three axes or none)")
+    return (float(values[0]), float(values[1]), float(values[2]))
+
+
+def reference_from_position_target(
+    frame: int,
+    type_mask: int,
+    position: Vec3,
+    velocity: Vec3,
+    acceleration: Vec3,
+    yaw: float,
+    yaw_rate: float,
+    vehicle_yaw_enu_rad: float,
+    limits: tuple[float, float, float],
+) -> Reference:
+    """A :class:`Reference` from SET_POSITION_TARGET_LOCAL_NED fields (PX4 semantics).
+
+    An ignored field is "not set". Raises :class:`SetpointError` for an unsupported frame,
+    a mask with nothing to fly, FORCE_SET, non-finite or absurd values.
+    """
+    if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
+        raise SetpointError(f"setpoint refused: frame {frame} unsupported (use LOCAL_NED 1 or BODY_NED 8)")
+    if type_mask & FORCE_SET:
+        raise SetpointError("setpoint refused: force setpoints (FORCE_SET) unsupported")
+    p = _group(position, type_mask, IGNORE_POSITION, "position")
+    v = _group(velocity, type_mask, IGNORE_VELOCITY, "velocity")
+    a = _group(acceleration, type_mask, IGNORE_ACCELERATION, "acceleration")
+    if p is None and v is None and a is None:
+        raise SetpointError("setpoint refused: position, velocity and acceleration all ignored")
+    if p is None and v is None:
+        raise SetpointError("setpoint refused: acceleration-only setpoints unsupported")
+    max_p, max_v, max_a = limits
+    for name, vec, limit in (("position", p, max_p), ("velocity", v, max_v), ("acceleration", a, max_a)):
+        if vec is None:
+            continue
+        if not all(math.isfinite(c) for c in vec):
+            raise SetpointError(f"setpoint refused: non-finite {name}")
+        if math.sqrt(sum(c * c for c in vec)) > limit:
+            raise SetpointError(f"setpoint refused: {name} magnitude beyond {limit:g}")
+    if frame == FRAME_BODY_NED and v is not None:
+        # BODY_NED: velocity relative to the vehicle's heading (PX4 rotates it by yaw).
+        yaw_ned = math.pi / 2 - vehicle_yaw_enu_rad
+        c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+        v = (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+    yaw_set = not type_mask & IGNORE_YAW
+    rate_set = not type_mask & IGNORE_YAW_RATE
+    if yaw_set and not math.isfinite(yaw):
+        raise SetpointError("setpoint refused: non-finite yaw")
+    if rate_set and not math.isfinite(yaw_rate):
+        raise SetpointError("setpoint refused: non-finite yaw rate")
+    return Reference(
+        world_vector(p) if p is not None else None,
+        world_vector(v) if v is not None else (None if p is None else (0.0, 0.0, 0.0)),
+        world_vector(a) if a is not None else (0.0, 0.0, 0.0),
+        yaw_rad=yaw_enu_from_ned(yaw) if yaw_set else vehicle_yaw_enu_rad,
+        yaw_rate_rad_s=-yaw_rate if rate_set else 0.0,
+    )
+
+
+def attitude_target_from_message(
+    type_mask: int,
+    q: tuple[float, ...],
+    body_rates_frd: Vec3,
+    thrust: float,
+    current_attitude_q: Quat,
+    max_collective_thrust_n: float,
+) -> AttitudeTarget:
+    """An :class:`AttitudeTarget` from SET_ATTITUDE_TARGET (quaternion and thrust, or rates).
+
+    ``thrust`` is PX4's normalised collective thrust in [0, 1].
+    """
+    if type_mask & IGNORE_THRUST:
+        raise SetpointError("attitude setpoint refused: thrust is required")
+    if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+        raise SetpointError(f"attitude setpoint refused: thrust must be in [0, 1] (got {thrust})")
+    rates = None
+    if not type_mask & IGNORE_BODY_RATES:
+        if not all(math.isfinite(c) for c in body_rates_frd):
+            raise SetpointError("attitude setpoint refused: non-finite body rates")
+        if max(abs(c) for c in body_rates_frd) > 20.0:
+            raise SetpointError("attitude setpoint refused: body rate beyond 20 rad/s")
+        rates = body_vector(body_rates_frd)
+    if type_mask & IGNORE_ATTITUDE:
+        if rates is None:
+            raise SetpointError("attitude setpoint refused: attitude and rates both ignored")
+        attitude = current_attitude_q  # pure rate control: no attitude error
+    else:
+        if not all(math.isfinite(c) for c in q):
+            raise SetpointError("attitude setpoint refused: non-finite quaternion")
+        norm = math.sqrt(sum(c * c for c in q))
+        if not 0.9 < norm < 1.1:
+            raise SetpointError(f"attitude setpoint refused: quaternion norm {norm:.3f} is not 1")
+        attitude = attitude_enu_from_ned(quat_normalize((q[0], q[1], q[2], q[3])))
+    return AttitudeTarget(attitude, thrust * max_collective_thrust_n, rates or (0.0, 0.0, 0.0))
+
+
+def local_position_ned(state: VehicleState) -> tuple[Vec3, Vec3]:
+    """Position and velocity in LOCAL_NED."""
+    return world_vector(state.position_m), world_vector(state.velocity_m_s)
+
+
+def attitude_ned(state: VehicleState) -> tuple[Quat, Vec3, Vec3]:
+    """NED/FRD quaternion, Euler angles (roll, pitch, yaw) and FRD body rates."""
+    q = attitude_ned_from_enu(state.attitude_q)
+    return q, quat_to_euler(q), body_vector(state.body_rate_rad_s)
