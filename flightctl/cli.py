@@ -1,4 +1,4 @@
-"""Command line: ``flightctl fly`` (in-process lockstep flight)."""
+"""Command line: ``flightctl fly`` (in-process lockstep flight) and ``flightctl serve`` (the MAVLink daemon)."""
 
 from __future__ import annotations
 
@@ -62,7 +62,66 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--ground-z", type=_finite_float, default=None, metavar="Z", help="put a floor at this height")
     fly.add_argument("--plot", metavar="DIR", default=None, help="write the seed 001 figures (PNG) here")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
+
+    serve = sub.add_parser(
+        "serve",
+        help="run the MAVLink offboard daemon against a simulator (PX4 SITL conventions)",
+        description="The MAVLink daemon: TCP client of the simulator (port 4560), UDP links for the offboard "
+        "API (14580 -> 14540) and the ground station (18570 -> 14550).",
+    )
+    serve.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    serve.add_argument("--gains", default=str(DEFAULT_GAINS_PATH), metavar="FILE")
+    serve.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE")
+    serve.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    serve.add_argument("--sim", default="127.0.0.1:4560", metavar="HOST:PORT", type=_host_port)
+    serve.add_argument("--api-port", type=_port, default=14580, help="local UDP port of the offboard API link")
+    serve.add_argument("--api-remote", type=_host_port, default="127.0.0.1:14540", metavar="HOST:PORT")
+    serve.add_argument("--gcs-port", type=_port, default=18570, help="local UDP port of the ground-station link")
+    serve.add_argument("--gcs-remote", type=_host_port, default="127.0.0.1:14550", metavar="HOST:PORT")
+    serve.add_argument("--takeoff-alt", type=_positive_float, default=1.0, metavar="M", help="MIS_TAKEOFF_ALT (m)")
+    serve.add_argument("--offboard-loss-timeout", type=_positive_float, default=1.0, metavar="S")
+    serve.add_argument("--offboard-loss-land-after", type=_positive_float, default=5.0, metavar="S")
     return parser
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 1-65535 (got {value})")
+    return value
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (got {text!r})")
+    return host, _port(port)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from flightctl.flight import load_setup
+    from flightctl.service.commander import ServiceParams
+    from flightctl.service.daemon import ServeOptions, serve
+
+    setup = load_setup(args.airframe, args.gains, args.overrides)
+    options = ServeOptions(
+        controller=args.controller,
+        sim_host=args.sim[0],
+        sim_port=args.sim[1],
+        api_local_port=args.api_port,
+        api_remote=args.api_remote,
+        gcs_local_port=args.gcs_port,
+        gcs_remote=args.gcs_remote,
+        service=ServiceParams(
+            takeoff_alt_m=args.takeoff_alt,
+            offboard_loss_timeout_s=args.offboard_loss_timeout,
+            offboard_loss_land_after_s=args.offboard_loss_land_after,
+        ),
+    )
+    return serve(setup, options)
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -106,10 +165,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "fly":
             return _cmd_fly(args)
+        if args.command == "serve":
+            return _cmd_serve(args)
     except ParamError as exc:
         print(f"flightctl: parameter error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:
+        print(f"flightctl: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
         print(f"flightctl: {exc}", file=sys.stderr)
         return 2
     parser.error(f"unknown command {args.command}")

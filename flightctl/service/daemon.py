@@ -1,0 +1,477 @@
+"""``flightctl serve``: the asyncio daemon. Thin plumbing around the commander and pipeline.
+
+* Simulator link: TCP client of the simulator (PX4's convention, port 4560). Each physics
+  step brings HIL_SENSOR and ODOMETRY (stamped with the sim time); the daemon answers each
+  step with one HIL_ACTUATOR_CONTROLS. In lockstep the loops are driven by that sim time:
+  the attitude loop ticks every ``physics / attitude`` steps, the position loop on its own
+  divider inside the controller.
+* Ground-station links: UDP, PX4 SITL defaults (offboard API local 14580 -> 14540, ground
+  station local 18570 -> 14550); each sends and receives on one socket and answers
+  whoever spoke last. System 1, component 1.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import sys
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from flightctl.flight import Setup, build_pipeline  # noqa: E402
+from flightctl.service import edge  # noqa: E402
+from flightctl.service.commander import (  # noqa: E402
+    ACCEPTED,
+    DENIED,
+    SEVERITY_WARNING,
+    UNSUPPORTED,
+    Commander,
+    Mode,
+    ServiceParams,
+)
+from flightctl.types import AttitudeTarget, Reference, VehicleState  # noqa: E402
+from sim_bridge.frames import world_vector  # noqa: E402
+from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
+
+SYSTEM_ID, COMPONENT_ID = 1, 1
+MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED = 1, 128
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
+CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
+# SYS_STATUS sensor bits: 3D gyro, accel, mag, absolute pressure, vision position, motor outputs,
+# AHRS, pre-arm check. The position source bit keeps MAVSDK's "local position ok" steady.
+SENSORS_PRESENT = 0x1 | 0x2 | 0x4 | 0x8 | 0x80 | 0x8000 | 0x200000
+PREARM_CHECK = 0x10000000
+
+#: Default telemetry streams: message id -> interval (s). SET_MESSAGE_INTERVAL changes them.
+DEFAULT_STREAMS = {
+    0: 1.0,  # HEARTBEAT
+    1: 1.0,  # SYS_STATUS
+    30: 0.02,  # ATTITUDE
+    31: 0.02,  # ATTITUDE_QUATERNION
+    32: 0.02,  # LOCAL_POSITION_NED
+    33: 0.1,  # GLOBAL_POSITION_INT
+    36: 0.1,  # SERVO_OUTPUT_RAW
+    242: 2.0,  # HOME_POSITION
+    245: 1.0,  # EXTENDED_SYS_STATE
+}
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
+EARTH_RADIUS_M = 6378137.0
+
+
+@dataclass
+class ServeOptions:
+    controller: str = "pd"
+    sim_host: str = "127.0.0.1"
+    sim_port: int = 4560
+    api_local_port: int = 14580
+    api_remote: tuple[str, int] = ("127.0.0.1", 14540)
+    gcs_local_port: int = 18570
+    gcs_remote: tuple[str, int] = ("127.0.0.1", 14550)
+    service: ServiceParams = field(default_factory=ServiceParams)
+
+
+class Link(asyncio.DatagramProtocol):
+    """One UDP MAVLink link: own socket, own parser, answers the peer that spoke last."""
+
+    def __init__(self, name: str, daemon: Daemon, remote: tuple[str, int]) -> None:
+        self.name = name
+        self.daemon = daemon
+        self.remote = remote
+        self.mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.mav.robust_parsing = True
+        self.transport: asyncio.DatagramTransport | None = None
+        self.bad_frames = 0
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        self.remote = (addr[0], addr[1])
+        try:
+            messages = self.mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - malformed input must never stop the loop
+            self.bad_frames += 1
+            return
+        for msg in messages:
+            if msg.get_type() == "BAD_DATA":
+                self.bad_frames += 1
+                continue
+            try:
+                self.daemon.on_gcs_message(self, msg)
+            except Exception as exc:  # noqa: BLE001
+                self.bad_frames += 1
+                self.daemon.statustext(SEVERITY_WARNING, f"rejected {msg.get_type()}: {exc}"[:50], link=self)
+
+    def send(self, msg) -> None:
+        if self.transport is not None:
+            self.transport.sendto(msg.pack(self.mav), self.remote)
+
+
+class Daemon:
+    def __init__(self, setup: Setup, options: ServeOptions) -> None:
+        self.setup = setup
+        self.options = options
+        self.airframe = setup.airframe
+        self.pipeline = build_pipeline(options.controller, setup.airframe, setup.params)
+        self.attitude_fallback = build_pipeline("pd", setup.airframe, setup.params)  # for attitude setpoints
+        self.commander = Commander(options.service, 4.0 * setup.airframe.max_rotor_thrust_n)
+        rates = setup.params.rates
+        self.divider = rates.physics_per_attitude
+        self.sim_mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.sim_mav.robust_parsing = True
+        self.links: list[Link] = []
+        self.streams = {mid: [interval, 0.0] for mid, interval in DEFAULT_STREAMS.items()}
+        self.state: VehicleState | None = None
+        self.now_s = 0.0
+        self.boot_us = 0
+        self.step = 0
+        self.controls = [0.0] * 16
+        self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self._sim_writer: asyncio.StreamWriter | None = None
+        self.stopping = asyncio.Event()
+        self.sim_steps = 0
+        self.bad_sim_frames = 0
+
+    # -- time and state ------------------------------------------------------------------------
+
+    def time_boot_ms(self) -> int:
+        return int(self.now_s * 1000.0)
+
+    def on_odometry(self, msg) -> None:
+        """One physics step of the simulator: state in, control tick if due, actuators out."""
+        self.boot_us = msg.time_usec
+        self.now_s = msg.time_usec * 1e-6
+        state = edge.state_from_odometry(
+            msg.x, msg.y, msg.z, msg.q, (msg.vx, msg.vy, msg.vz), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        )
+        self.state = state
+        self.commander.on_state(self.now_s, state)
+        if self.step % self.divider == 0:
+            self.control_tick(state)
+        self.step += 1
+        self.send_actuators()
+        self.telemetry()
+
+    def control_tick(self, state: VehicleState) -> None:
+        target = self.commander.target(self.now_s)
+        if target is None:
+            self.pipeline.reset()
+            self.pipeline.lag.reset((0.0, 0.0, 0.0, 0.0))  # the rotors are stopped
+            self.attitude_fallback.reset()
+            self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
+        elif isinstance(target, AttitudeTarget):
+            wrench = self.attitude_fallback.controller.attitude.update(self.now_s, state, target)  # type: ignore[attr-defined]
+            speeds, _ = self.pipeline.mixer.rotor_speeds_rad_s(wrench)
+            self.rotor_cmd = self.pipeline.lag.update(speeds)
+        else:
+            self.rotor_cmd = self.pipeline.step(self.now_s, state, target).rotor_speed_rad_s
+        w_max = self.airframe.max_rotor_speed_rad_s
+        for i, w in enumerate(self.rotor_cmd):
+            self.controls[i] = min(max(w / w_max, 0.0), 1.0)
+        if self.commander.changed:
+            self.commander.changed = False
+            self.send_heartbeat()
+        self.flush_events()
+
+    def send_actuators(self) -> None:
+        writer = self._sim_writer
+        if writer is None:
+            return
+        armed = self.commander.armed
+        msg = self.sim_mav.hil_actuator_controls_encode(
+            self.boot_us, self.controls if armed else [0.0] * 16, 1 | (128 if armed else 0), 1
+        )
+        writer.write(msg.pack(self.sim_mav))
+
+    # -- simulator link ------------------------------------------------------------------------
+
+    async def sim_link(self) -> None:
+        """Connect to the simulator, reconnecting whenever the link drops."""
+        warned = False
+        while not self.stopping.is_set():
+            try:
+                reader, writer = await asyncio.open_connection(self.options.sim_host, self.options.sim_port)
+            except OSError:
+                if not warned:
+                    print(f"flightctl: waiting for the simulator on {self.options.sim_host}:{self.options.sim_port}",
+                          file=sys.stderr, flush=True)
+                    warned = True
+                await asyncio.sleep(0.2)
+                continue
+            sock = writer.get_extra_info("socket")
+            if sock is not None:
+                import socket
+
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._sim_writer = writer
+            self.commander.sim_connected = True
+            hb = self.sim_mav.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 0, 0, MAV_STATE_STANDBY)
+            writer.write(hb.pack(self.sim_mav))
+            print(f"flightctl: simulator connected on {self.options.sim_host}:{self.options.sim_port}", flush=True)
+            try:
+                while True:
+                    data = await reader.read(65536)
+                    if not data:
+                        break
+                    try:
+                        messages = self.sim_mav.parse_buffer(data) or []
+                    except Exception:  # noqa: BLE001
+                        self.bad_sim_frames += 1
+                        continue
+                    for msg in messages:
+                        if msg.get_msgId() == 331:
+                            self.on_odometry(msg)
+            except (ConnectionError, OSError):
+                pass
+            finally:
+                self._sim_writer = None
+                self.commander.sim_connected = False
+                if self.commander.armed:
+                    self.commander.disarm("simulator link lost: motors off, disarmed")
+                    self.flush_events()
+                self.controls = [0.0] * 16
+                writer.close()
+            print("flightctl: simulator link lost; reconnecting", file=sys.stderr, flush=True)
+            warned = False
+
+    # -- ground-station messages ----------------------------------------------------------------
+
+    def _for_us(self, msg) -> bool:
+        return getattr(msg, "target_system", 0) in (0, SYSTEM_ID) and getattr(msg, "target_component", 0) in (
+            0,
+            COMPONENT_ID,
+        )
+
+    def on_gcs_message(self, link: Link, msg) -> None:
+        mid = msg.get_msgId()
+        if mid == 76 or mid == 75:  # COMMAND_LONG, COMMAND_INT
+            if not self._for_us(msg):
+                return
+            if mid == 76:
+                params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            else:
+                params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+            self.on_command(link, msg, msg.command, params)
+        elif mid == 84:  # SET_POSITION_TARGET_LOCAL_NED
+            if self._for_us(msg):
+                self.on_position_target(link, msg)
+        elif mid == 82:  # SET_ATTITUDE_TARGET
+            if self._for_us(msg):
+                self.on_attitude_target(link, msg)
+        elif mid == 4:  # PING
+            if msg.target_system == 0:
+                link.send(link.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def on_command(self, link: Link, msg, command: int, params: tuple[float, ...]) -> None:
+        if command == CMD_SET_MESSAGE_INTERVAL:
+            result = self.set_message_interval(params[0], params[1])
+            reason = None if result == ACCEPTED else f"message interval refused for id {params[0]}"
+        elif command == CMD_REQUEST_MESSAGE:
+            result = ACCEPTED if self.send_message(int(params[0]) if math.isfinite(params[0]) else -1, link) else UNSUPPORTED
+            reason = None if result == ACCEPTED else f"cannot send message id {params[0]}"
+        else:
+            result, reason = self.commander.command(int(command), params)
+        link.send(
+            link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
+        if reason:
+            self.statustext(SEVERITY_WARNING, reason, link=link)
+        if self.commander.changed:
+            self.commander.changed = False
+            self.send_heartbeat()
+        self.flush_events()
+
+    def set_message_interval(self, msg_id: float, interval_us: float) -> int:
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in self.streams:
+            return DENIED
+        stream = self.streams[int(msg_id)]
+        if interval_us == 0:
+            stream[0] = DEFAULT_STREAMS[int(msg_id)]
+        elif interval_us < 0:
+            stream[0] = math.inf
+        else:
+            stream[0] = max(interval_us * 1e-6, 0.001)
+        return ACCEPTED
+
+    def _vehicle_yaw(self) -> float:
+        return quat_to_euler(self.state.attitude_q)[2] if self.state else 0.0
+
+    def on_position_target(self, link: Link, msg) -> None:
+        p = self.commander.params
+        try:
+            reference = edge.reference_from_position_target(
+                msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+                (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate, self._vehicle_yaw(),
+                (p.max_position_m, p.max_speed_m_s, p.max_acceleration_m_s2),
+            )
+        except edge.SetpointError as exc:
+            self.statustext(SEVERITY_WARNING, str(exc), link=link)
+            return
+        self.commander.offboard_reference(reference)
+
+    def on_attitude_target(self, link: Link, msg) -> None:
+        try:
+            target = edge.attitude_target_from_message(
+                msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
+                self.state.attitude_q if self.state else IDENTITY_Q, self.commander.max_collective_thrust_n,
+            )
+        except edge.SetpointError as exc:
+            self.statustext(SEVERITY_WARNING, str(exc), link=link)
+            return
+        self.commander.offboard_attitude(target)
+
+    # -- telemetry ---------------------------------------------------------------------------------
+
+    def broadcast(self, build) -> None:
+        for link in self.links:
+            link.send(build(link.mav))
+
+    def statustext(self, severity: int, text: str, link: Link | None = None) -> None:
+        raw = text.encode("utf-8")[:50]
+        targets = [link] if link is not None else self.links
+        for target in targets:
+            target.send(target.mav.statustext_encode(severity, raw))
+
+    def flush_events(self) -> None:
+        events, self.commander.events = self.commander.events, []
+        for event in events:
+            self.statustext(event.severity, event.text)
+
+    def send_heartbeat(self) -> None:
+        c = self.commander
+        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
+        status = MAV_STATE_ACTIVE if c.armed else MAV_STATE_STANDBY
+        if not c.sim_connected:
+            status = MAV_STATE_CRITICAL if c.armed else MAV_STATE_STANDBY
+        self.broadcast(lambda m: m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status))
+
+    def telemetry(self) -> None:
+        now = self.now_s
+        for mid, stream in self.streams.items():
+            interval, last = stream
+            if now - last >= interval - 1e-9:
+                stream[1] = now
+                self.send_message(mid)
+
+    def send_message(self, mid: int, link: Link | None = None) -> bool:
+        """Send message ``mid`` now (to one link or all); False if it is not one we send."""
+        build = self._builders().get(mid)
+        if build is None:
+            return False
+        if mid != 0 and mid != 148 and self.state is None:
+            return True  # nothing to say yet; the request itself is fine
+        if link is None:
+            self.broadcast(build)
+        else:
+            link.send(build(link.mav))
+        return True
+
+    def _builders(self):
+        c, s = self.commander, self.state
+        t_ms = self.time_boot_ms()
+
+        def heartbeat(m):
+            base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
+            status = MAV_STATE_ACTIVE if c.armed else MAV_STATE_STANDBY
+            return m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status)
+
+        def sys_status(m):
+            health = SENSORS_PRESENT | (PREARM_CHECK if c.prearm_failure() is None else 0)
+            present = SENSORS_PRESENT | PREARM_CHECK
+            return m.sys_status_encode(present, present, health, 0, 4200, -1, -1, 0, 0, 0, 0, 0, 0)
+
+        def attitude(m):
+            q, (roll, pitch, yaw), (p, qr, r) = edge.attitude_ned(s)
+            return m.attitude_encode(t_ms, roll, pitch, yaw, p, qr, r)
+
+        def attitude_quaternion(m):
+            q, _, (p, qr, r) = edge.attitude_ned(s)
+            return m.attitude_quaternion_encode(t_ms, q[0], q[1], q[2], q[3], p, qr, r, [0.0] * 4)
+
+        def local_position(m):
+            (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
+            return m.local_position_ned_encode(t_ms, x, y, z, vx, vy, vz)
+
+        def global_position(m):
+            (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
+            lat = HOME_LAT_DEG + math.degrees(x / EARTH_RADIUS_M)
+            lon = HOME_LON_DEG + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+            _, (_, _, yaw), _ = edge.attitude_ned(s)
+            hdg = int(math.degrees(yaw) % 360.0 * 100)
+            return m.global_position_int_encode(
+                t_ms, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT_M - z) * 1000), int(-z * 1000),
+                int(vx * 100), int(vy * 100), int(vz * 100), hdg,
+            )
+
+        def servo_output(m):
+            pwm = [int(1000 + 1000 * u) if c.armed else 900 for u in self.controls[:8]]
+            return m.servo_output_raw_encode(self.boot_us & 0xFFFFFFFF, 0, *pwm)
+
+        def home(m):
+            hx, hy, hz = world_vector(c.home_m)
+            return m.home_position_encode(
+                int(HOME_LAT_DEG * 1e7), int(HOME_LON_DEG * 1e7), int(HOME_ALT_M * 1000), hx, hy, hz,
+                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.boot_us,
+            )
+
+        def extended_sys_state(m):
+            return m.extended_sys_state_encode(0, c.landed_state)
+
+        def autopilot_version(m):
+            return m.autopilot_version_encode(
+                0x1 | 0x2 | 0x4 | 0x80 | 0x100 | 0x400 | 0x8000, 0x01000000, 0, 0, 0,
+                [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
+            )
+
+        return {0: heartbeat, 1: sys_status, 30: attitude, 31: attitude_quaternion, 32: local_position,
+                33: global_position, 36: servo_output, 242: home, 245: extended_sys_state, 148: autopilot_version}
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        o = self.options
+        for name, port, remote in (("api", o.api_local_port, o.api_remote), ("gcs", o.gcs_local_port, o.gcs_remote)):
+            link = Link(name, self, remote)
+            await loop.create_datagram_endpoint(lambda link=link: link, local_addr=("127.0.0.1", port))
+            self.links.append(link)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.stopping.set)
+            except (NotImplementedError, RuntimeError):
+                pass
+        print(f"flightctl: serving {o.controller}; MAVLink api udp {o.api_local_port}->{o.api_remote[1]}, "
+              f"gcs udp {o.gcs_local_port}->{o.gcs_remote[1]}", flush=True)
+        sim = asyncio.create_task(self.sim_link())
+        beat = asyncio.create_task(self.wall_heartbeat())
+        await self.stopping.wait()
+        for task in (sim, beat):
+            task.cancel()
+        for link in self.links:
+            if link.transport is not None:
+                link.transport.close()
+        if self._sim_writer is not None:
+            self._sim_writer.close()
+
+    async def wall_heartbeat(self) -> None:
+        """1 Hz heartbeats on the wall clock while no simulator drives the sim clock."""
+        while True:
+            await asyncio.sleep(1.0)
+            if self._sim_writer is None:
+                self.send_heartbeat()
+
+
+def serve(setup: Setup, options: ServeOptions) -> int:
+    daemon = Daemon(setup, options)
+    try:
+        asyncio.run(daemon.run())
+    except KeyboardInterrupt:
+        pass
+    return 0

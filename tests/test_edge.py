@@ -1,0 +1,91 @@
+"""The MAVLink edge: setpoint decoding (PX4 type_mask semantics) and state conversion."""
+
+import math
+
+import pytest
+
+from flightctl.service import edge
+from sim_bridge.frames import attitude_ned_from_enu
+from sim_bridge.rotation import quat_from_euler
+
+LIMITS = (100.0, 5.0, 15.0)
+POS_MASK = 0x09F8  # MAVSDK set_position_ned: x y z and yaw
+VEL_MASK = 0x09C7  # MAVSDK set_velocity_ned: vx vy vz and yaw
+
+
+def decode(mask, p=(0, 0, 0), v=(0, 0, 0), a=(0, 0, 0), yaw=0.0, yaw_rate=0.0, frame=1, vehicle_yaw=0.0):
+    return edge.reference_from_position_target(frame, mask, p, v, a, yaw, yaw_rate, vehicle_yaw, LIMITS)
+
+
+def test_mavsdk_position_setpoint_maps_north_east_down_to_enu():
+    ref = decode(POS_MASK, p=(1.0, 2.0, -3.0), yaw=0.0)
+    assert ref.position_m == (2.0, 1.0, 3.0)  # east, north, up
+    assert ref.velocity_m_s == (0.0, 0.0, 0.0)
+    assert ref.yaw_rad == pytest.approx(math.pi / 2)  # facing north
+
+
+def test_velocity_only_setpoint_leaves_position_unset():
+    ref = decode(VEL_MASK, v=(0.5, 0.0, -0.2))
+    assert ref.position_m is None
+    assert ref.velocity_m_s == (0.0, 0.5, 0.2)
+
+
+def test_body_ned_rotates_velocity_by_heading():
+    # vehicle facing east (ENU yaw 0 = NED yaw 90 deg): "forward" 1 m/s is east
+    ref = decode(VEL_MASK, v=(1.0, 0.0, 0.0), frame=8, vehicle_yaw=0.0)
+    assert ref.velocity_m_s == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+
+
+def test_ignored_yaw_keeps_the_current_heading():
+    ref = decode(POS_MASK | 0x400, p=(0, 0, -1), vehicle_yaw=0.7)
+    assert ref.yaw_rad == 0.7
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        (dict(mask=0b111111111), "all ignored"),
+        (dict(mask=POS_MASK, frame=7), "frame 7"),
+        (dict(mask=POS_MASK | 0x200), "FORCE_SET"),
+        (dict(mask=0x09F8 | 0b001, p=(0, 0, -1)), "partial position"),
+        (dict(mask=POS_MASK, p=(math.nan, 0, -1)), "non-finite position"),
+        (dict(mask=POS_MASK, p=(math.inf, 0, -1)), "non-finite position"),
+        (dict(mask=POS_MASK, p=(1e6, 0, -1)), "position magnitude"),
+        (dict(mask=VEL_MASK, v=(30.0, 0, 0)), "velocity magnitude"),
+        (dict(mask=0b000111111 | 0xC00, a=(1, 0, 0)), "acceleration-only"),
+        (dict(mask=POS_MASK & ~0x400, p=(0, 0, -1), yaw=math.nan), "non-finite yaw"),
+    ],
+)
+def test_refused_setpoints_say_why(kwargs, words):
+    mask = kwargs.pop("mask")
+    with pytest.raises(edge.SetpointError, match=words):
+        decode(mask, **kwargs)
+
+
+def test_state_from_odometry_round_trips_a_tilted_moving_vehicle():
+    q_enu = quat_from_euler(0.2, -0.1, 0.5)
+    q_ned = attitude_ned_from_enu(q_enu)
+    # body FRD velocity of a vehicle moving 1 m/s forward
+    state = edge.state_from_odometry(1.0, 2.0, -3.0, q_ned, (1.0, 0.0, 0.0), (0.1, 0.2, 0.3))
+    assert state.position_m == (2.0, 1.0, 3.0)
+    assert state.body_rate_rad_s == (0.1, -0.2, -0.3)
+    assert state.attitude_q == pytest.approx(q_enu, abs=1e-12)
+    # forward in FLU, rotated into ENU, is the same world direction
+    from sim_bridge.rotation import rotate
+
+    assert state.velocity_m_s == pytest.approx(rotate(q_enu, (1.0, 0.0, 0.0)), abs=1e-12)
+
+
+def test_attitude_target_decoding():
+    q_level_north = [math.cos(0.0), 0.0, 0.0, 0.0]  # NED yaw 0: facing north
+    t = edge.attitude_target_from_message(0b111, q_level_north, (0, 0, 0), 0.5, (1, 0, 0, 0), 0.6)
+    assert t.thrust_n == pytest.approx(0.3)
+    assert t.attitude_q == pytest.approx(quat_from_euler(0.0, 0.0, math.pi / 2), abs=1e-12)
+    rates = edge.attitude_target_from_message(0x80, [1, 0, 0, 0], (0.1, 0.2, 0.3), 0.5, (1, 0, 0, 0), 0.6)
+    assert rates.body_rate_rad_s == (0.1, -0.2, -0.3)
+    for bad in (dict(thrust=1.5), dict(thrust=math.nan), dict(q=[2, 0, 0, 0]), dict(q=[math.nan, 0, 0, 0])):
+        args = dict(type_mask=0b111, q=[1, 0, 0, 0], body_rates_frd=(0, 0, 0), thrust=0.5,
+                    current_attitude_q=(1, 0, 0, 0), max_collective_thrust_n=0.6)
+        args.update(bad)
+        with pytest.raises(edge.SetpointError):
+            edge.attitude_target_from_message(**args)
