@@ -81,7 +81,51 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--takeoff-alt", type=_positive_float, default=1.0, metavar="M", help="MIS_TAKEOFF_ALT (m)")
     serve.add_argument("--offboard-loss-timeout", type=_positive_float, default=1.0, metavar="S")
     serve.add_argument("--offboard-loss-land-after", type=_positive_float, default=5.0, metavar="S")
+
+    sim = sub.add_parser(
+        "sim",
+        help="start the plant and the daemon in real time on PX4's SITL ports and serve until Ctrl-C",
+        description="What to run before connecting QGroundControl, MAVProxy (udp:127.0.0.1:14550) or a MAVSDK "
+        "script (udpin://0.0.0.0:14540).",
+    )
+    sim.add_argument("--controller", choices=CONTROLLERS, default="pd")
+
+    demo = sub.add_parser(
+        "demo",
+        help="fly the circle helix through the whole MAVLink path (lockstep) and draw the figures",
+    )
+    demo.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    demo.add_argument("--profile", choices=PROFILES, default="constant")
+    demo.add_argument("--plot", metavar="DIR", default="out", help="where the figures go (default out/)")
     return parser
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import signal
+    import time
+
+    from flightctl.launch import Ports, start_processes
+
+    procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True)
+    print("flightctl sim: running in real time. Connect QGroundControl or MAVProxy to udp:127.0.0.1:14550, "
+          "MAVSDK to udpin://0.0.0.0:14540. Ctrl-C stops.", flush=True)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    try:
+        while procs.running() and not stop:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        procs.stop()
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from flightctl.demo import run_demo
+
+    run_demo(args.controller, args.plot, args.profile)
+    return 0
 
 
 def _port(text: str) -> int:
@@ -167,6 +211,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_fly(args)
         if args.command == "serve":
             return _cmd_serve(args)
+        if args.command == "sim":
+            return _cmd_sim(args)
+        if args.command == "demo":
+            return _cmd_demo(args)
     except ParamError as exc:
         print(f"flightctl: parameter error: {exc}", file=sys.stderr)
         return 2

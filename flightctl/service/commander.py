@@ -64,6 +64,7 @@ class ServiceParams:
     offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     offboard_loss_land_after_s: float = 5.0  # then land after holding this long (COM_FAIL_ACT_T-like)
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
+    setpoint_extrapolation_s: float = 0.1  # how far a position+velocity setpoint is followed between samples
     max_position_m: float = 100.0  # setpoints beyond this are absurd for this vehicle
     max_speed_m_s: float = 5.0
     max_acceleration_m_s2: float = 15.0
@@ -300,7 +301,9 @@ class Commander:
             sp = self._setpoint
             if sp is None:
                 return self._hold
-            return sp.reference if sp.reference is not None else sp.attitude
+            if sp.reference is None:
+                return sp.attitude
+            return self._extrapolated(sp.reference, now_s - sp.received_s)
         if self.landed and mode in (Mode.HOLD, Mode.POSCTL, Mode.LAND):
             return None  # armed and idle on the ground
         if mode is Mode.TAKEOFF:
@@ -310,6 +313,25 @@ class Commander:
         if mode is Mode.RTL:
             return self._return()
         return self._hold
+
+    def _extrapolated(self, reference: Reference, age_s: float) -> Reference:
+        """A position setpoint that also carries velocity (and acceleration) is a sample of a
+        trajectory: between samples the target moves along it, for at most
+        ``setpoint_extrapolation_s``, so the flight does not depend on when exactly a 20-50 Hz
+        setpoint stream arrives. Position-only setpoints (zero velocity) are held as given."""
+        p, v = reference.position_m, reference.velocity_m_s
+        if p is None or v is None or age_s <= 0.0:
+            return reference
+        dt = min(age_s, self.params.setpoint_extrapolation_s)
+        a = reference.acceleration_m_s2
+        return reference._replace(
+            position_m=(
+                p[0] + (v[0] + 0.5 * a[0] * dt) * dt,
+                p[1] + (v[1] + 0.5 * a[1] * dt) * dt,
+                p[2] + (v[2] + 0.5 * a[2] * dt) * dt,
+            ),
+            velocity_m_s=(v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt),
+        )
 
     def _vertical_path(self, target_z: float, speed_m_s: float, then: Mode) -> Reference:
         """A rest-to-rest quintic climb from where the mode began to ``target_z``."""

@@ -427,7 +427,7 @@ class Daemon:
         def autopilot_version(m):
             return m.autopilot_version_encode(
                 0x1 | 0x2 | 0x4 | 0x80 | 0x100 | 0x400 | 0x8000, 0x01000000, 0, 0, 0,
-                [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
+                [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18,
             )
 
         return {0: heartbeat, 1: sys_status, 30: attitude, 31: attitude_quaternion, 32: local_position,

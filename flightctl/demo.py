@@ -1,0 +1,126 @@
+"""``flightctl demo``: fly the circle helix through the whole MAVLink path.
+
+Starts ``sim_bridge`` and ``flightctl serve`` in lockstep, then a bundled pymavlink client
+arms, takes off, goes to the helix start, streams the helix as offboard position,
+velocity and acceleration setpoints (paced by sim time), holds, lands and disarms. The
+seed 001 figures are drawn from the telemetry alone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightctl.client import Client
+from flightctl.launch import start_stack
+from flightctl.trajectories import make_trajectory
+from sim_bridge.frames import world_vector
+
+ARM, TAKEOFF, LAND, SET_MODE = 400, 22, 21, 176
+#: SET_POSITION_TARGET_LOCAL_NED: position, velocity, acceleration and yaw used; yaw rate ignored.
+MASK_PVA_YAW = 0x800
+ALTITUDE_M = 1.0  # the helix is flown 1 m above the floor (the seeds' z = 0 is in the air)
+
+
+@dataclass
+class DemoResult:
+    """Histories from telemetry, in the internal frame (ENU), for the figures and metrics."""
+
+    controller: str
+    trajectory: str
+    t_s: np.ndarray
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    ref_position_m: np.ndarray
+    ref_velocity_m_s: np.ndarray
+    rotor_speed_cmd_rad_s: np.ndarray
+    wall_s: float
+
+    @property
+    def rmse_m(self) -> float:
+        err = np.linalg.norm(self.position_m - self.ref_position_m, axis=1)
+        return float(np.sqrt(np.mean(err**2)))
+
+
+def _expect_ack(api: Client, command: int, *params: float) -> None:
+    ack = api.command(command, *params)
+    if ack.result != 0:
+        raise RuntimeError(f"command {command} refused (MAV_RESULT {ack.result}): {api.statustexts[-1:]}")
+
+
+def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor_speed_rad_s: float = 2500.0) -> DemoResult:
+    """Fly the circle helix with ``api`` on a running stack and return what telemetry showed."""
+    wall0 = time.monotonic()
+    traj = make_trajectory("circle", profile)
+    _expect_ack(api, ARM, 1)
+    api.wait("HEARTBEAT", 10.0, lambda m: bool(m.base_mode & 128))
+    _expect_ack(api, TAKEOFF)
+    api.wait("LOCAL_POSITION_NED", 60.0, lambda m: abs(m.z + ALTITUDE_M) < 0.02 and abs(m.vz) < 0.05)
+
+    def setpoint(t_s: float):
+        ref = traj.reference(t_s)
+        p = world_vector((ref.position_m[0], ref.position_m[1], ref.position_m[2] + ALTITUDE_M))
+        v = world_vector(ref.velocity_m_s)
+        a = world_vector(ref.acceleration_m_s2)
+        api.send(api.mav.set_position_target_local_ned_encode(
+            api.sim_ms, 1, 1, 1, MASK_PVA_YAW, *p, *v, *a, math.pi / 2, 0.0))
+        return ref
+
+    # Settle at rest at the helix start (t < 0: the start point with zero derivatives; the
+    # constant-rate helix's own t = 0 sample already carries its full speed).
+    setpoint(-1.0)
+    _expect_ack(api, SET_MODE, 1, 6, 0)  # OFFBOARD
+    api.fly_for(5.0, lambda: setpoint(-1.0))
+    t0_ms = api.sim_ms
+    rows = []
+    duration_s = traj.duration_s + 2.0
+    deadline = time.monotonic() + 120.0
+    while api.sim_ms - t0_ms < duration_s * 1000.0:
+        if time.monotonic() > deadline:
+            raise TimeoutError("the vehicle's clock stopped during the helix")
+        for msg in api.poll():
+            if msg.get_type() != "LOCAL_POSITION_NED":
+                continue
+            t = (msg.time_boot_ms - t0_ms) * 1e-3
+            setpoint(t)  # a trajectory sample: the vehicle follows it until the next one
+            here = traj.reference(t)
+            servo = api.last.get("SERVO_OUTPUT_RAW")
+            motors = [(getattr(servo, f"servo{i}_raw", 1000) - 1000) / 1000.0 * max_rotor_speed_rad_s
+                      for i in range(1, 5)] if servo else [0.0] * 4
+            rows.append((t, world_vector((msg.x, msg.y, msg.z)), world_vector((msg.vx, msg.vy, msg.vz)),
+                         (here.position_m[0], here.position_m[1], here.position_m[2] + ALTITUDE_M),
+                         here.velocity_m_s, motors))
+    _expect_ack(api, LAND)
+    api.wait("HEARTBEAT", 60.0, lambda m: not m.base_mode & 128)
+    return DemoResult(
+        controller=controller,
+        trajectory=f"circle-{profile} (MAVLink)",
+        t_s=np.array([r[0] for r in rows]),
+        position_m=np.array([r[1] for r in rows]),
+        velocity_m_s=np.array([r[2] for r in rows]),
+        ref_position_m=np.array([r[3] for r in rows]),
+        ref_velocity_m_s=np.array([r[4] for r in rows]),
+        rotor_speed_cmd_rad_s=np.array([r[5] for r in rows]),
+        wall_s=time.monotonic() - wall0,
+    )
+
+
+def run_demo(controller: str = "pd", out_dir: str | None = "out", profile: str = "constant") -> DemoResult:
+    stack = start_stack(controller)
+    try:
+        result = fly_helix(stack.api, controller, profile)
+    finally:
+        stack.stop()
+    err = np.linalg.norm(result.position_m - result.ref_position_m, axis=1)
+    print(f"demo: {controller} flew the circle helix through MAVLink (sim_bridge + flightctl serve, lockstep)")
+    print(f"  position error: RMSE {result.rmse_m * 1000:.1f} mm, max {err.max() * 1000:.1f} mm, "
+          f"{len(result.t_s)} telemetry samples, {result.wall_s:.1f} s wall for the whole flight")
+    if out_dir:
+        from flightctl.figures import plot_flight
+
+        for path in plot_flight(result, out_dir, prefix=f"demo_{controller}_circle"):
+            print(f"  wrote {path}")
+    return result

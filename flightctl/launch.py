@@ -1,0 +1,155 @@
+"""Start the whole stack as real processes: ``sim_bridge`` and ``flightctl serve``.
+
+Used by ``flightctl sim`` / ``flightctl demo`` and by the tests. Processes are stopped with
+SIGTERM (SIGKILL after 5 s), so nothing is orphaned and no port stays bound.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from flightctl.client import Client, free_port
+
+
+@dataclass
+class Ports:
+    """The four MAVLink endpoints. Defaults are PX4 SITL's."""
+
+    sim: int = 4560
+    api_local: int = 14580
+    api_remote: int = 14540
+    gcs_local: int = 18570
+    gcs_remote: int = 14550
+
+    @classmethod
+    def free(cls) -> Ports:
+        udp = socket.SOCK_DGRAM
+        return cls(free_port(), free_port(udp), free_port(udp), free_port(udp), free_port(udp))
+
+
+@dataclass
+class Processes:
+    sim: subprocess.Popen
+    daemon: subprocess.Popen
+    ports: Ports
+    output: dict[str, list[str]] = field(default_factory=dict)
+
+    def running(self) -> bool:
+        return self.sim.poll() is None and self.daemon.poll() is None
+
+    def stop(self) -> None:
+        for proc in (self.daemon, self.sim):
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in (self.daemon, self.sim):
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _drain(proc: subprocess.Popen, lines: list[str], echo: bool) -> None:
+    """Keep reading a child's output so it never blocks on a full pipe."""
+
+    def run() -> None:
+        for line in proc.stdout:  # type: ignore[union-attr]
+            lines.append(line)
+            if echo:
+                sys.stdout.write(line)
+
+    threading.Thread(target=run, daemon=True).start()
+
+
+def _wait_line(proc: subprocess.Popen, lines: list[str], needle: str, timeout_s: float, echo: bool) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()  # type: ignore[union-attr]
+        lines.append(line)
+        if echo and line:
+            sys.stdout.write(line)
+        if needle in line:
+            _drain(proc, lines, echo)
+            return
+        if not line and proc.poll() is not None:
+            raise RuntimeError(f"{proc.args[2] if len(proc.args) > 2 else proc.args}: exited with "
+                               f"{proc.returncode} before it was ready:\n{''.join(lines[-20:])}")
+    raise TimeoutError(f"no {needle!r} within {timeout_s} s:\n{''.join(lines[-20:])}")
+
+
+def start_processes(
+    ports: Ports,
+    *,
+    controller: str = "pd",
+    lockstep: bool = True,
+    sim_args: tuple[str, ...] = (),
+    serve_args: tuple[str, ...] = (),
+    echo: bool = False,
+) -> Processes:
+    """Start the plant, then the daemon; return once the daemon is connected to it."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
+    sim_cmd = [sys.executable, "-m", "sim_bridge", "--port", str(ports.sim), *sim_args]
+    if not lockstep:
+        sim_cmd.append("--no-lockstep")
+    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    output: dict[str, list[str]] = {"sim_bridge": [], "flightctl": []}
+    try:
+        _wait_line(sim, output["sim_bridge"], "listening", 20.0, echo)
+    except Exception:
+        sim.kill()
+        raise
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "flightctl.cli", "serve", "--controller", controller,
+         "--sim", f"127.0.0.1:{ports.sim}",
+         "--api-port", str(ports.api_local), "--api-remote", f"127.0.0.1:{ports.api_remote}",
+         "--gcs-port", str(ports.gcs_local), "--gcs-remote", f"127.0.0.1:{ports.gcs_remote}", *serve_args],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )
+    procs = Processes(sim, daemon, ports, output)
+    try:
+        _wait_line(daemon, output["flightctl"], "simulator connected", 20.0, echo)
+    except Exception:
+        procs.stop()
+        raise
+    return procs
+
+
+@dataclass
+class Stack:
+    """Both processes plus a client on each link (for tests and the demo)."""
+
+    processes: Processes
+    api: Client
+    gcs: Client
+
+    def stop(self) -> None:
+        self.processes.stop()
+        self.api.close()
+        self.gcs.close()
+
+
+def start_stack(controller: str = "pd", sim_args: tuple[str, ...] = (), serve_args: tuple[str, ...] = ()) -> Stack:
+    """The lockstep stack on free ports, with an API client and a ground-station client."""
+    ports = Ports.free()
+    api = Client(ports.api_remote)
+    gcs = Client(ports.gcs_remote, sysid=255, compid=230)
+    try:
+        procs = start_processes(ports, controller=controller, sim_args=sim_args, serve_args=serve_args)
+    except Exception:
+        api.close()
+        gcs.close()
+        raise
+    stack = Stack(procs, api, gcs)
+    try:
+        api.wait("HEARTBEAT", 20.0)
+        gcs.wait("HEARTBEAT", 20.0)
+    except Exception:
+        stack.stop()
+        raise
+    return stack

@@ -1,0 +1,235 @@
+"""What the simulated vehicle's sensors read: plant state in, MAVLink field values out.
+
+Pure math, no I/O. Inputs follow :mod:`sim_bridge.rotation` (world ENU z up, body FLU,
+quaternion body to world); outputs are in MAVLink's NED / FRD, converted only through
+:mod:`sim_bridge.frames`. Each ``*_fields`` function returns a NamedTuple whose fields are
+the arguments of the matching pymavlink ``*_encode`` method after ``time_usec``, in order,
+so the caller writes ``mav.hil_sensor_encode(time_usec, *hil_sensor_fields(...))``.
+
+* HIL_SENSOR (107): accelerometer (specific force, m/s^2), gyro (rad/s), magnetometer
+  (gauss), barometer (hPa, m, degC), all FRD; ``fields_updated`` ACCEL | GYRO | MAG | BARO.
+* ODOMETRY (331): LOCAL_NED position, NED attitude, body-FRD velocity and rates.
+* HIL_STATE_QUATERNION (115): ground truth in PX4's integer units (degE7, mm, cm/s, mG).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+from sim_bridge.frames import attitude_ned_from_enu, body_vector, world_vector
+from sim_bridge.plant import PlantState
+from sim_bridge.rotation import Quat, Vec3, quat_conjugate, rotate
+
+#: Earth magnetic field in NED (gauss): 0.21 G north, 0.42 G down (about Zurich, PX4's SITL home).
+EARTH_FIELD_NED_GAUSS: Vec3 = (0.21, 0.0, 0.42)
+#: HIL_SENSOR_UPDATED_FLAGS: ACCEL 0x007 | GYRO 0x038 | MAG 0x1C0 | BARO 0x1A00 (abs pressure,
+#: pressure altitude, temperature). A group counts only when all its bits are set.
+FIELDS_UPDATED = 0x007 | 0x038 | 0x1C0 | 0x1A00  # 0x1BFF
+#: ISA sea level: 1013.25 hPa, 15 degC, lapse 6.5 K/km; p = p0 (1 - 2.25577e-5 h)^5.25588.
+ISA_P0_HPA = 1013.25
+ISA_T0_C = 15.0
+ISA_LAPSE_K_PER_M = 0.0065
+ISA_K = 2.25577e-5
+ISA_EXPONENT = 5.25588
+#: Standard gravity, the "G" of MAVLink's mG.
+ONE_G_M_S2 = 9.80665
+#: Flat-earth conversion radius (WGS-84 equatorial), as PX4's SITL map projection.
+EARTH_RADIUS_M = 6378137.0
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_FRD = 12
+MAV_ESTIMATOR_TYPE_MOCAP = 6
+#: MAVLink: a NaN first element marks a covariance as unknown.
+UNKNOWN_COVARIANCE: tuple[float, ...] = (math.nan,) + (0.0,) * 20
+ODOMETRY_QUALITY = 100  # percent: ground truth
+
+_INT16_MIN, _INT16_MAX = -32768, 32767
+_UINT16_MAX = 65535
+
+
+@dataclass(frozen=True)
+class Home:
+    """Geodetic position of the local origin. Default: PX4's SITL home (Zurich)."""
+
+    lat_deg: float = 47.397742
+    lon_deg: float = 8.545594
+    alt_m: float = 488.0
+
+
+@dataclass
+class SensorNoise:
+    """Zero-mean Gaussian noise on the gyro and the accelerometer, per axis, seeded.
+
+    The draws come from one ``random.Random(seed)`` in a fixed order (gyro x, y, z, then
+    accelerometer x, y, z, each step), so a run is reproducible. A zero std draws nothing.
+    """
+
+    gyro_std_rad_s: float = 0.0
+    accel_std_m_s2: float = 0.0
+    seed: int = 0
+    _rng: random.Random = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in ("gyro_std_rad_s", "accel_std_m_s2"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0 (got {value})")
+        self._rng = random.Random(self.seed)
+
+    def gyro(self, v: Vec3) -> Vec3:
+        return self._perturb(v, self.gyro_std_rad_s)
+
+    def accel(self, v: Vec3) -> Vec3:
+        return self._perturb(v, self.accel_std_m_s2)
+
+    def _perturb(self, v: Vec3, std: float) -> Vec3:
+        if std == 0.0:
+            return v
+        gauss = self._rng.gauss
+        return (v[0] + gauss(0.0, std), v[1] + gauss(0.0, std), v[2] + gauss(0.0, std))
+
+
+class HilSensorFields(NamedTuple):
+    xacc: float
+    yacc: float
+    zacc: float
+    xgyro: float
+    ygyro: float
+    zgyro: float
+    xmag: float
+    ymag: float
+    zmag: float
+    abs_pressure: float
+    diff_pressure: float
+    pressure_alt: float
+    temperature: float
+    fields_updated: int
+    id: int
+
+
+class OdometryFields(NamedTuple):
+    frame_id: int
+    child_frame_id: int
+    x: float
+    y: float
+    z: float
+    q: list[float]
+    vx: float
+    vy: float
+    vz: float
+    rollspeed: float
+    pitchspeed: float
+    yawspeed: float
+    pose_covariance: tuple[float, ...]
+    velocity_covariance: tuple[float, ...]
+    reset_counter: int
+    estimator_type: int
+    quality: int
+
+
+class HilStateQuaternionFields(NamedTuple):
+    attitude_quaternion: list[float]
+    rollspeed: float
+    pitchspeed: float
+    yawspeed: float
+    lat: int
+    lon: int
+    alt: int
+    vx: int
+    vy: int
+    vz: int
+    ind_airspeed: int
+    true_airspeed: int
+    xacc: int
+    yacc: int
+    zacc: int
+
+
+def barometer(altitude_amsl_m: float) -> tuple[float, float, float]:
+    """ISA ``(abs_pressure_hpa, pressure_alt_m, temperature_c)`` at an altitude above sea level."""
+    pressure_hpa = ISA_P0_HPA * (1.0 - ISA_K * altitude_amsl_m) ** ISA_EXPONENT
+    return pressure_hpa, altitude_amsl_m, ISA_T0_C - ISA_LAPSE_K_PER_M * altitude_amsl_m
+
+
+def magnetometer_frd(q_ned_frd: Quat) -> Vec3:
+    """The earth field (gauss) seen in the FRD body: ``R_ned_frd^T m_ned``."""
+    return rotate(quat_conjugate(q_ned_frd), EARTH_FIELD_NED_GAUSS)
+
+
+def hil_sensor_fields(
+    state: PlantState,
+    specific_force_flu_m_s2: Vec3,
+    home_alt_m: float = Home.alt_m,
+    noise: SensorNoise | None = None,
+) -> HilSensorFields:
+    """HIL_SENSOR: IMU (FRD), magnetometer (FRD), barometer at ``home_alt_m + z_up``.
+
+    ``specific_force_flu_m_s2`` is the plant's :meth:`Quadrotor.specific_force_body_m_s2`
+    (what an ideal accelerometer reads: at rest it points up, so FRD z reads -g).
+    """
+    acc = body_vector(specific_force_flu_m_s2)
+    gyro = body_vector(state.body_rate_rad_s)
+    if noise is not None:
+        gyro = noise.gyro(gyro)
+        acc = noise.accel(acc)
+    mag = magnetometer_frd(attitude_ned_from_enu(state.attitude_q))
+    pressure, pressure_alt, temperature = barometer(home_alt_m + state.position_m[2])
+    return HilSensorFields(
+        acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
+        pressure, 0.0, pressure_alt, temperature, FIELDS_UPDATED, 0,
+    )
+
+
+def odometry_fields(state: PlantState) -> OdometryFields:
+    """ODOMETRY: LOCAL_NED pose, body-FRD velocity and rates, covariances unknown."""
+    q = state.attitude_q
+    x, y, z = world_vector(state.position_m)
+    q_ned = attitude_ned_from_enu(q)
+    v_frd = body_vector(rotate(quat_conjugate(q), state.velocity_m_s))  # R(q)^T v_enu, FLU -> FRD
+    roll_rate, pitch_rate, yaw_rate = body_vector(state.body_rate_rad_s)
+    return OdometryFields(
+        MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, x, y, z, list(q_ned), v_frd[0], v_frd[1], v_frd[2],
+        roll_rate, pitch_rate, yaw_rate, UNKNOWN_COVARIANCE, UNKNOWN_COVARIANCE,
+        0, MAV_ESTIMATOR_TYPE_MOCAP, ODOMETRY_QUALITY,
+    )
+
+
+def geodetic_from_ned(home: Home, north_m: float, east_m: float, down_m: float) -> tuple[int, int, int]:
+    """Flat-earth ``(lat degE7, lon degE7, alt mm)`` of a NED offset from ``home``."""
+    lat = home.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = home.lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))))
+    return round(lat * 1e7), round(lon * 1e7), round((home.alt_m - down_m) * 1000.0)
+
+
+def _int16(value: float) -> int:
+    v = round(value)
+    return _INT16_MIN if v < _INT16_MIN else _INT16_MAX if v > _INT16_MAX else v
+
+
+def hil_state_quaternion_fields(
+    state: PlantState,
+    specific_force_flu_m_s2: Vec3,
+    home: Home = Home(),
+    wind_m_s: Vec3 = (0.0, 0.0, 0.0),
+) -> HilStateQuaternionFields:
+    """HIL_STATE_QUATERNION: ground truth in integer units.
+
+    Velocity NED (cm/s), airspeed ``|v - wind|`` (cm/s, indicated = true), accelerations the
+    accelerometer's specific force in FRD (mG), all clamped to their integer fields.
+    """
+    north, east, down = world_vector(state.position_m)
+    lat, lon, alt = geodetic_from_ned(home, north, east, down)
+    vn, ve, vd = world_vector(state.velocity_m_s)
+    vx, vy, vz = state.velocity_m_s
+    airspeed = min(_UINT16_MAX, round(100.0 * math.sqrt(
+        (vx - wind_m_s[0]) ** 2 + (vy - wind_m_s[1]) ** 2 + (vz - wind_m_s[2]) ** 2)))
+    ax, ay, az = body_vector(specific_force_flu_m_s2)
+    p, q, r = body_vector(state.body_rate_rad_s)
+    mg = 1000.0 / ONE_G_M_S2
+    return HilStateQuaternionFields(
+        list(attitude_ned_from_enu(state.attitude_q)), p, q, r, lat, lon, alt,
+        _int16(100.0 * vn), _int16(100.0 * ve), _int16(100.0 * vd), airspeed, airspeed,
+        _int16(ax * mg), _int16(ay * mg), _int16(az * mg),
+    )

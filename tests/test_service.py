@@ -1,0 +1,192 @@
+"""The MAVLink service, driven the way a user drives it: a MAVLink client over real UDP
+sockets against the real daemon (``flightctl serve``) and the real plant process
+(``python -m sim_bridge``) in lockstep.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import time
+
+import pytest
+
+from flightctl.client import NAN
+from flightctl.launch import start_stack
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+HOLD = (4 << 16) | (3 << 24)
+OFFBOARD = 6 << 16
+LAND = (4 << 16) | (6 << 24)
+TAKEOFF = (4 << 16) | (2 << 24)
+ARM, TAKEOFF_CMD, LAND_CMD, SET_MODE = 400, 22, 21, 176
+POSITION_TOL_M = 0.05  # a held setpoint settles to mm; 5 cm leaves room for the approach
+
+
+@pytest.fixture()
+def stack():
+    s = start_stack()
+    yield s
+    s.stop()
+
+
+def wait_armed(client, armed: bool, timeout_s: float = 10.0):
+    return client.wait("HEARTBEAT", timeout_s, lambda m: bool(m.base_mode & 128) == armed and m.get_srcSystem() == 1)
+
+
+def take_off(api, height_m: float = 1.0) -> None:
+    assert api.command(ARM, 1).result == 0
+    wait_armed(api, True)
+    assert api.command(TAKEOFF_CMD).result == 0  # all NaN: MIS_TAKEOFF_ALT
+    api.wait("LOCAL_POSITION_NED", 30.0, lambda m: abs(m.z + height_m) < 0.02 and abs(m.vz) < 0.05)
+
+
+def test_heartbeat_says_px4_quadrotor_in_hold(stack):
+    hb = stack.api.wait("HEARTBEAT")
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+    assert hb.type == 2 and hb.autopilot == 12
+    assert hb.base_mode & 1 and not hb.base_mode & 128
+    assert hb.custom_mode == HOLD
+    assert hb.system_status == 3  # standby
+    status = stack.api.wait("SYS_STATUS")
+    assert status.onboard_control_sensors_health & 0x10000000  # armable
+    assert status.onboard_control_sensors_present & 0x80 and status.onboard_control_sensors_health & 0x80
+
+
+def test_arm_takeoff_offboard_position_and_velocity_then_land_and_disarm(stack):
+    api = stack.api
+    take_off(api, 1.0)
+    hb = api.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == HOLD)
+    assert hb.base_mode & 128
+    # Offboard as MAVSDK does it: first setpoint ~1 ms before the mode command.
+    api.position_ned(1.0, 0.0, -1.0)
+    ack = api.command(SET_MODE, 1, 6, 0)
+    assert ack.result == 0
+    api.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == OFFBOARD)
+    api.fly_for(4.0, lambda: api.position_ned(1.0, 0.0, -1.0))
+    pos = api.local_position()
+    assert math.dist((pos.x, pos.y, pos.z), (1.0, 0.0, -1.0)) < POSITION_TOL_M
+    # Velocity leg: 0.5 m/s east for 2 s.
+    east0 = pos.y
+    api.fly_for(2.0, lambda: api.velocity_ned(0.0, 0.5, 0.0))
+    pos = api.local_position()
+    assert pos.vy == pytest.approx(0.5, abs=0.05)
+    assert pos.y - east0 == pytest.approx(1.0, abs=0.15)
+    assert pos.z == pytest.approx(-1.0, abs=POSITION_TOL_M)
+    # Land: descends, reports on ground, auto-disarms.
+    assert api.command(LAND_CMD).result == 0
+    api.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == LAND)
+    api.wait("EXTENDED_SYS_STATE", 40.0, lambda m: m.landed_state == 1)
+    wait_armed(api, False, timeout_s=30.0)
+    assert abs(api.local_position().z) < 0.03
+    if not any("auto-disarmed" in t for t in api.statustexts):
+        api.wait("STATUSTEXT", 5.0, lambda m: "auto-disarmed" in m.text)
+
+
+def test_command_acks(stack):
+    api = stack.api
+    assert api.command(12345).result == 3  # UNSUPPORTED
+    assert api.command(ARM, 7).result == 2  # DENIED: param1 must be 0 or 1
+    assert api.command(TAKEOFF_CMD).result == 2  # DENIED: not armed
+    assert api.command(SET_MODE, 1, 6, 0).result == 1  # TEMPORARILY_REJECTED: no setpoint
+    assert api.command(SET_MODE, 1, 9, 9).result == 3  # unknown mode
+    assert api.command(SET_MODE, 1, 4, 3).result == 0  # hold
+    # REQUEST_MESSAGE: HOME_POSITION and AUTOPILOT_VERSION arrive
+    api.last.pop("HOME_POSITION", None)
+    assert api.command(512, 242).result == 0
+    assert api.last.get("HOME_POSITION") or api.wait("HOME_POSITION", 5.0)
+    assert api.command(512, 148).result == 0  # the reply comes before the ACK
+    assert api.last.get("AUTOPILOT_VERSION") or api.wait("AUTOPILOT_VERSION", 5.0)
+    assert api.command(512, 9999).result == 3
+    # SET_MESSAGE_INTERVAL: ATTITUDE at 10 Hz of sim time
+    assert api.command(511, 30, 100000).result == 0
+    stamps = []
+    while len(stamps) < 6:
+        stamps.append(api.wait("ATTITUDE", 5.0).time_boot_ms)
+    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    assert all(95 <= g <= 105 for g in gaps), gaps
+    assert api.command(511, 777, 1000).result == 2  # a message we do not stream
+    # A command for another system gets no answer at all.
+    with pytest.raises(TimeoutError):
+        api.command(ARM, 1, target=(42, 1), timeout_s=1.0)
+    assert "not armed" in " ".join(api.statustexts)
+
+
+def test_offboard_loss_holds_then_lands(stack):
+    api = stack.api
+    take_off(api, 1.0)
+    api.position_ned(0.0, 0.0, -1.0)
+    assert api.command(SET_MODE, 1, 6, 0).result == 0
+    api.fly_for(1.0, lambda: api.position_ned(0.0, 0.0, -1.0))
+    t_last = api.sim_ms
+    hb = api.wait("HEARTBEAT", 10.0, lambda m: m.custom_mode == HOLD)
+    t_hold = api.sim_ms
+    assert 950 <= t_hold - t_last <= 1300  # the 1 s timeout (client-side stamps are +-20 ms)
+    api.wait("STATUSTEXT", 5.0, lambda m: "lost" in m.text)
+    api.wait("HEARTBEAT", 20.0, lambda m: m.custom_mode == LAND)
+    assert 4900 <= api.sim_ms - t_hold <= 5500
+    assert hb.base_mode & 128
+
+
+def test_bad_input_changes_nothing(stack):
+    api = stack.api
+    take_off(api, 1.0)
+    rng = random.Random(7)
+    good = api.mav.command_long_encode(1, 1, 12345, 0, 0, 0, 0, 0, 0, 0, 0).pack(api.mav)
+    for _ in range(50):
+        api.send_raw(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))))
+    api.send_raw(good[: len(good) // 2])  # truncated
+    broken = bytearray(good)
+    broken[-1] ^= 0xFF  # CRC broken
+    api.send_raw(bytes(broken))
+    # NaN, infinite and absurd setpoints are refused with a STATUSTEXT
+    for x in (NAN, math.inf, 1e9):
+        api.position_ned(x, 0.0, -1.0)
+        api.wait("STATUSTEXT", 5.0, lambda m: "refused" in m.text)
+    # a setpoint addressed to another system is ignored
+    api.position_ned(3.0, 0.0, -1.0, target=(42, 1))
+    assert api.command(SET_MODE, 1, 6, 0).result == 1  # still no valid setpoint
+    # the vehicle still holds and still answers
+    api.fly_for(2.0)
+    pos = api.local_position()
+    assert math.dist((pos.x, pos.y, pos.z), (0.0, 0.0, -1.0)) < 0.02
+    assert api.command(12345).result == 3
+
+
+def test_attitude_setpoint_flies_attitude_and_thrust(stack):
+    api = stack.api
+    take_off(api, 1.0)
+    hover = 0.30 / 0.575  # weight / max collective thrust, normalised
+    q_level = [1.0, 0.0, 0.0, 0.0]
+
+    def level():
+        api.send(api.mav.set_attitude_target_encode(api.sim_ms, 1, 1, 0b111, q_level, 0, 0, 0, hover * 1.05))
+
+    level()
+    assert api.command(SET_MODE, 1, 6, 0).result == 0
+    z0 = api.local_position().z
+    api.fly_for(1.0, level)
+    pos = api.local_position()
+    assert pos.z < z0 - 0.05  # 5 % above hover thrust climbs
+    att = api.wait("ATTITUDE")
+    assert abs(att.roll) < 0.02 and abs(att.pitch) < 0.02
+
+
+@pytest.mark.parametrize("controller", ["pd", "lqr"])
+def test_mavlink_flight_agrees_with_in_process_flight(controller):
+    """The same controllers, unchanged: the circle helix flown through MAVLink (setpoints
+    streamed at 50 Hz of sim time by the bundled client, state from ODOMETRY) matches the
+    in-process flight's RMSE within 10 % (measured: pd 19.1 vs 18.4 mm, lqr 16.3 vs 15.9 mm)."""
+    from flightctl.demo import fly_helix
+    from flightctl.flight import fly
+
+    in_process = fly(controller, "circle").metrics()["rmse_m"]
+    s = start_stack(controller)
+    try:
+        over_mavlink = fly_helix(s.api, controller).rmse_m
+    finally:
+        s.stop()
+    assert over_mavlink == pytest.approx(in_process, rel=0.10)
