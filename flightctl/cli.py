@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--api-remote", type=_host_port, default="127.0.0.1:14540", metavar="HOST:PORT")
     serve.add_argument("--gcs-port", type=_port, default=18570, help="local UDP port of the ground-station link")
     serve.add_argument("--gcs-remote", type=_host_port, default="127.0.0.1:14550", metavar="HOST:PORT")
+    serve.add_argument("--no-lockstep", dest="lockstep", action="store_false",
+                       help="the simulator runs in real time (clears the lockstep flag it is sent)")
     serve.add_argument("--takeoff-alt", type=_positive_float, default=1.0, metavar="M", help="MIS_TAKEOFF_ALT (m)")
     serve.add_argument("--offboard-loss-timeout", type=_positive_float, default=1.0, metavar="S")
     serve.add_argument("--offboard-loss-land-after", type=_positive_float, default=5.0, metavar="S")
@@ -106,7 +108,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     from flightctl.launch import Ports, start_processes
 
-    procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True)
+    procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True,
+                            serve_args=("--no-lockstep",))
     print("flightctl sim: running in real time. Connect QGroundControl or MAVProxy to udp:127.0.0.1:14550, "
           "MAVSDK to udpin://0.0.0.0:14540. Ctrl-C stops.", flush=True)
     stop = []
@@ -117,7 +120,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        # Ctrl-C reached the children too; let them finish instead of interrupting the wait.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         procs.stop()
+    print("flightctl sim: stopped", flush=True)
     return 0
 
 
@@ -159,6 +165,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         api_remote=args.api_remote,
         gcs_local_port=args.gcs_port,
         gcs_remote=args.gcs_remote,
+        lockstep=args.lockstep,
         service=ServiceParams(
             takeoff_alt_m=args.takeoff_alt,
             offboard_loss_timeout_s=args.offboard_loss_timeout,

@@ -74,6 +74,7 @@ class ServeOptions:
     api_remote: tuple[str, int] = ("127.0.0.1", 14540)
     gcs_local_port: int = 18570
     gcs_remote: tuple[str, int] = ("127.0.0.1", 14550)
+    lockstep: bool = True
     service: ServiceParams = field(default_factory=ServiceParams)
 
 
@@ -186,7 +187,8 @@ class Daemon:
             return
         armed = self.commander.armed
         msg = self.sim_mav.hil_actuator_controls_encode(
-            self.boot_us, self.controls if armed else [0.0] * 16, 1 | (128 if armed else 0), 1
+            self.boot_us, self.controls if armed else [0.0] * 16, 1 | (128 if armed else 0),
+            1 if self.options.lockstep else 0,
         )
         writer.write(msg.pack(self.sim_mav))
 
