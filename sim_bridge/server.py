@@ -215,8 +215,9 @@ class FrameReader:
     complete, CRC-valid frame starts after it within the data already received.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, skip_ids: frozenset[int] = frozenset()) -> None:
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self._skip = skip_ids  # message ids dropped undecoded while in sync (decoding costs ~10 us)
         self._buf = bytearray()
         self._in_sync = True  # a TCP stream starts at a frame boundary
         self.bad = 0  # rejected frames and runs of garbage bytes
@@ -247,6 +248,11 @@ class FrameReader:
                 self._reject()
                 i = later
                 continue
+            if self._skip and self._in_sync:
+                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16 if buf[i] == _MARKER_V2 else buf[i + 5]
+                if msgid in self._skip:
+                    i += length
+                    continue
             msg = self._decode(buf[i : i + length])
             if msg is None:
                 self._reject()

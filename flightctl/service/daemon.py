@@ -38,8 +38,12 @@ from flightctl.service.commander import (  # noqa: E402
 from flightctl.types import AttitudeTarget, Reference, VehicleState  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
 from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
+from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
+#: The simulator's sensor and ground-truth messages: the controllers fly on ODOMETRY (float
+#: local state) and the rest is dropped without decoding it.
+SIM_IGNORED_IDS = frozenset({107, 115})
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED = 1, 128
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
@@ -217,19 +221,16 @@ class Daemon:
             hb = self.sim_mav.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 0, 0, MAV_STATE_STANDBY)
             writer.write(hb.pack(self.sim_mav))
             print(f"flightctl: simulator connected on {self.options.sim_host}:{self.options.sim_port}", flush=True)
+            frames = FrameReader(skip_ids=SIM_IGNORED_IDS)
             try:
                 while True:
                     data = await reader.read(65536)
                     if not data:
                         break
-                    try:
-                        messages = self.sim_mav.parse_buffer(data) or []
-                    except Exception:  # noqa: BLE001
-                        self.bad_sim_frames += 1
-                        continue
-                    for msg in messages:
+                    for msg in frames.feed(data):
                         if msg.get_msgId() == 331:
                             self.on_odometry(msg)
+                    self.bad_sim_frames = frames.bad
             except (ConnectionError, OSError):
                 pass
             finally:
