@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightctl.controllers.geometric import GeometricGains
 from flightctl.controllers.luukkonen import LuukkonenGains
 from flightctl.controllers.pd import AttitudeGains, PositionGains
 from sim_bridge.airframe import PARAMS_DIR
@@ -62,6 +63,7 @@ class FlightParams:
     luukkonen: LuukkonenGains
     lqr: LQRWeights
     integral: IntegralGains
+    se3: GeometricGains
     source: str
 
 
@@ -112,6 +114,13 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
     )
     lk.finish()
 
+    g = s.section("se3")
+    se3 = GeometricGains(
+        kx=g.vector("kx", 3, ge=0.0), kv=g.vector("kv", 3, ge=0.0),
+        kR=g.vector("kR", 3, ge=0.0), kOmega=g.vector("kOmega", 3, ge=0.0),
+    )
+    g.finish()
+
     lq = s.section("lqr")
     q_diag = lq.vector("q_diag", 12)
     r_diag = lq.vector("r_diag", 4)
@@ -134,6 +143,7 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
         luukkonen=luukkonen,
         lqr=weights,
         integral=integral,
+        se3=se3,
         source=source,
     )
 

@@ -34,6 +34,12 @@ luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); the seeds gi
   attitude_kp: [900.0, 900.0, 100.0]  # 1/s^2, Euler-angle PD
   attitude_kd: [60.0, 60.0, 20.0]     # 1/s
 
+se3:                   # geometric tracking on SE(3) (Lee, Leok, McClamroch, CDC 2010); not in the seeds
+  kx: [40.0, 40.0, 20.0]            # 1/s^2, times the mass
+  kv: [12.0, 12.0, 9.0]             # 1/s, times the mass
+  kR: [900.0, 900.0, 100.0]         # 1/s^2, times the inertia; stable with 0.005-0.072 s motors
+  kOmega: [60.0, 60.0, 20.0]        # 1/s, times the inertia
+
 lqr:                   # LQR on the hover linearisation (seed 000 eq. 4)
   # State weights in seed 000 order: x y z roll pitch yaw vx vy vz roll_rate pitch_rate yaw_rate.
   # Chosen (Bryson-style, then tuned in simulation over motor lags 0.005-0.072 s) against the

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from flightctl.controllers.base import Controller
+from flightctl.controllers.geometric import GeometricSE3
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
 from flightctl.controllers.luukkonen import LuukkonenPD
@@ -17,7 +18,7 @@ from sim_bridge.airframe import Airframe
 if TYPE_CHECKING:
     from flightctl.params import FlightParams
 
-CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
+CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3")
 
 
 def make_controller(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
@@ -54,6 +55,8 @@ def _make_bare(name: str, airframe: Airframe, params: "FlightParams") -> Control
             max_position_error_m=w.max_position_error_m,
             tilt_max_rad=params.tilt_max_rad,
         )
+    if name == "se3":
+        return GeometricSE3(airframe, params.se3, tilt_max_rad=params.tilt_max_rad)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 

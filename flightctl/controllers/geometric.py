@@ -28,11 +28,19 @@ Feed-forward (the desired frame's motion, from the flat outputs):
   :func:`~flightctl.controllers.base.jerk_body_rates`: with ``c = |F|/m``,
   ``h = (j - (b3d.j) b3d) / c``, ``W_d = (-h.b2d, h.b1d, yaw_rate b3d_z)``.
 * ``W_d'`` (rad/s^2) from the reference snap ``s``: differentiating
-  ``c b3d = a + g e3`` twice (``b_i' = R_d (W_d x e_i)``, ``c' = b3d.j``) gives
-  ``W_d'_x = (-b2d.s - 2 c' W_d_x + c W_d_y W_d_z) / c``,
-  ``W_d'_y = (b1d.s - 2 c' W_d_y - c W_d_x W_d_z) / c`` and
-  ``W_d'_z = yaw_accel b3d_z + yaw_rate (W_d_y b1d_z - W_d_x b2d_z)``
-  (the derivative of ``jerk_body_rates``'s yaw-rate approximation).
+  ``c b3d = a + g e3`` twice (``b_i' = R_d (w x e_i)`` with ``w`` the angular velocity of
+  ``R_d``, ``c' = b3d.j``) gives
+  ``W_d'_x = (-b2d.s - 2 c' W_d_x + c W_d_y w_z) / c``,
+  ``W_d'_y = (b1d.s - 2 c' W_d_y - c W_d_x w_z) / c`` and
+  ``W_d'_z = yaw_accel b3d_z + yaw_rate (W_d_y b1d_z - W_d_x b2d_z)``.
+  ``W_d_z = yaw_rate b3d_z`` is ``jerk_body_rates``'s (Mellinger-Kumar) approximation
+  of the frame's rate about ``b3d``; the cross terms use the exact one, from
+  ``b2d . b1c = 0``: ``w_z = (W_d_x (b3d . b1c) + yaw_rate b3d_z / n) / n`` with
+  ``n = |b3d x b1c|``. So ``W_d'_x``, ``W_d'_y`` are the exact derivatives of ``W_d_x``,
+  ``W_d_y`` and ``W_d'_z`` that of the approximate ``W_d_z`` (the two yaw rates differ by
+  a few mrad/s on the diamond, with yaw held at 0). The paper's ``W_d'`` term could be
+  dropped at a small cost; kept, it cuts the quintic circle's RMSE from 39 / 42 um to
+  9 / 18 um (motor time constant 0.005 / 0.072 s).
 
 Both use the reference derivatives only (the paper differentiates the whole ``F``,
 feedback included, which needs the measured acceleration): exact on the reference, a
@@ -53,7 +61,8 @@ kept at least 10 % of the weight so ``b3d`` is always defined and the yaw axis `
 never parallel to it. ``f`` is clamped at zero (rotors cannot push), which an inverted
 vehicle hits: it rights itself first, then climbs.
 
-Pure float math, no numpy and no state: one tick costs a few microseconds.
+Pure float math, no numpy, no state but the diagnostic ``limited`` flag: one tick costs
+about 6 us in CPython 3.11 (median of timeit, 10000 calls).
 """
 
 from __future__ import annotations
@@ -82,9 +91,11 @@ class GeometricGains:
     kOmega: Vec3
 
 
-#: The gains to ship (for the YAML; pass them explicitly). They fly the Crazyflie with both public motor models (0.005 s and 0.072 s,
-#: behind the pipeline's motor-lag compensation): the cascaded PD tracking preset's
-#: numbers (params/gains_tracking.yaml), position ~6 rad/s, attitude 30 rad/s damping 1.0.
+#: The gains to ship (for the YAML; the constructor takes them explicitly): the cascaded
+#: PD tracking preset's numbers (params/gains_tracking.yaml), position ~6 rad/s, attitude
+#: 30 rad/s at damping 1.0. They fly the Crazyflie with both public motor models (0.005 s
+#: and 0.072 s, behind the pipeline's motor-lag compensation); an attitude loop of
+#: 1600/80 loses the vehicle on the circle with the 0.072 s motor, 484/40 tracks worse.
 DEFAULT_GAINS = GeometricGains(
     kx=(40.0, 40.0, 20.0),
     kv=(12.0, 12.0, 9.0),
@@ -194,8 +205,10 @@ class GeometricSE3:
         sx, sy_, sz = reference.snap_m_s4
         c = f_norm / m
         c_dot = jerk[0] * b3x + jerk[1] * b3y + jerk[2] * b3z
-        adx = (-(sx * b2x + sy_ * b2y + sz * b2z) - 2.0 * c_dot * odx + c * ody * odz) / c
-        ady = ((sx * b1x + sy_ * b1y + sz * b1z) - 2.0 * c_dot * ody - c * odx * odz) / c
+        # The frame's own rate about b3d (from b2d . b1c = 0); odz is its approximation.
+        oz = (odx * (b3x * cy + b3y * sy) + yaw_rate * b3z / n2) / n2
+        adx = (-(sx * b2x + sy_ * b2y + sz * b2z) - 2.0 * c_dot * odx + c * ody * oz) / c
+        ady = ((sx * b1x + sy_ * b1y + sz * b1z) - 2.0 * c_dot * ody - c * odx * oz) / c
         adz = reference.yaw_accel_rad_s2 * b3z + yaw_rate * (ody * b1z - odx * b2z)
         # In the body frame: R^T R_d W_d = R^T (world vector R_d W_d); likewise W_d'.
         wwx = odx * b1x + ody * b2x + odz * b3x
