@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="fly the circle helix through the whole MAVLink path (lockstep) and draw the figures",
     )
-    demo.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    demo.add_argument("--controller", choices=CONTROLLERS, default="lqr")
     demo.add_argument("--profile", choices=PROFILES, default="constant")
     demo.add_argument("--plot", metavar="DIR", default="out", help="where the figures go (default out/)")
     return parser

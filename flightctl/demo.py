@@ -60,13 +60,17 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
     _expect_ack(api, TAKEOFF)
     api.wait("LOCAL_POSITION_NED", 60.0, lambda m: abs(m.z + ALTITUDE_M) < 0.02 and abs(m.vz) < 0.05)
 
+    t0_ms = api.sim_ms
+
     def setpoint(t_s: float):
+        """Send the helix sample at helix time ``t_s``, stamped with the vehicle time it is for."""
         ref = traj.reference(t_s)
         p = world_vector((ref.position_m[0], ref.position_m[1], ref.position_m[2] + ALTITUDE_M))
         v = world_vector(ref.velocity_m_s)
         a = world_vector(ref.acceleration_m_s2)
+        stamp_ms = max(int(t0_ms + t_s * 1000.0), 0) if t_s >= 0.0 else api.sim_ms
         api.send(api.mav.set_position_target_local_ned_encode(
-            api.sim_ms, 1, 1, 1, MASK_PVA_YAW, *p, *v, *a, math.pi / 2, 0.0))
+            stamp_ms, 1, 1, 1, MASK_PVA_YAW, *p, *v, *a, math.pi / 2, 0.0))
         return ref
 
     # Settle at rest at the helix start (t < 0: the start point with zero derivatives; the
@@ -74,7 +78,7 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
     setpoint(-1.0)
     _expect_ack(api, SET_MODE, 1, 6, 0)  # OFFBOARD
     api.fly_for(5.0, lambda: setpoint(-1.0))
-    t0_ms = api.sim_ms
+    t0_ms = api.sim_ms  # the helix starts now, on the vehicle's clock
     rows = []
     duration_s = traj.duration_s + 2.0
     deadline = time.monotonic() + 120.0
@@ -108,7 +112,7 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
     )
 
 
-def run_demo(controller: str = "pd", out_dir: str | None = "out", profile: str = "constant") -> DemoResult:
+def run_demo(controller: str = "lqr", out_dir: str | None = "out", profile: str = "constant") -> DemoResult:
     stack = start_stack(controller)
     try:
         result = fly_helix(stack.api, controller, profile)

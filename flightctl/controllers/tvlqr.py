@@ -30,7 +30,7 @@ Model (seed 000 eq. 3, written with matrices; frames of :mod:`sim_bridge.rotatio
 
 At hover the Jacobians reduce to :func:`flightctl.design.hover_linearization` exactly.
 
-Decisions (see the report in the module's tests and benchmark):
+Decisions (measured in ``tests/test_tvlqr.py`` and ``benchmarks/bench_tvlqr.py``):
 
 * The reference attitude is that of :func:`~flightctl.controllers.base.thrust_vector_attitude`
   (body z along the thrust, ``b2 = b3 x (cos yaw, sin yaw, 0)``), the convention every
@@ -44,18 +44,30 @@ Decisions (see the report in the module's tests and benchmark):
 * The nominal between schedule samples is interpolated: cubic Hermite for position and
   velocity (their exact derivatives, velocity and acceleration, are stored), linear for
   angles, Euler rates and ``u0``. At 100 Hz the position interpolation error is below
-  1e-8 m on the shipped trajectories (linear would be ~2e-5 m, a quarter of the hover
-  LQR's whole quintic-circle error); re-evaluating flatness every tick would cost more
-  than the rest of the tick.
-* The discretisation is the zero-order hold (``scipy.linalg.expm`` of the augmented
-  matrix, batched); first order (``I + A dt``) is available (``method="euler"``) and
-  measured in the benchmark: its gains differ from the ZOH gains by several per cent at
-  100 Hz, which costs tracking accuracy for no time worth having.
+  1e-9 m on the shipped trajectories (linear would be up to 2.6e-5 m, a third of the
+  hover LQR's whole quintic-circle error); re-evaluating flatness every tick would cost
+  more than the rest of the tick.
+* The discretisation is the exact zero-order hold, ``expm([[A, B], [0, 0]] dt)``, by a
+  batched series (:func:`_zoh_series`, equal to ``scipy.linalg.expm`` to 1e-15 and 3-4x
+  faster); ``method="expm"`` runs scipy's, ``method="euler"`` the first-order
+  ``I + A dt, B dt``. At 100 Hz first order moves the gains by 2.8 % of the largest
+  entry and the closed-loop RMSE by -2.5 .. +2.5 % (benchmark: better on the smooth
+  trajectories, worse on the constant-rate circle); it saves ~5 ms of ~30, so the exact
+  hold stays the default (and keeps ``K_0 -> dlqr_gain`` exact).
 * The cost is discretised as ``Q dt, R dt`` so that ``P_k`` stays in the units of the
   continuous cost-to-go ``S(t)``; the default ``Q_f`` is the hover CARE solution (the
   cost-to-go of the hover LQR that takes over after the horizon). A constant ``Q, R``
   scale leaves ``K`` unchanged, so over a long hover horizon ``K_0`` equals
-  :func:`flightctl.design.dlqr_gain` at the schedule rate.
+  :func:`flightctl.design.dlqr_gain` at the schedule rate. (At 100 Hz that gain is ~20 %
+  softer than the CARE gain: it assumes the input held for 10 ms. Scheduling at 500 Hz
+  changes the tracking by ~1 %, so 100 Hz stays.)
+
+Measured against the hover LQR (same weights, both with integral action): 4x lower RMSE
+on the quintic circle (0.005 s motors; 2x at 0.072 s), equal on the constant-rate circle
+(its velocity steps at 0 and T dominate; lower after 2 s), and 1.4x *higher* on the
+diamond with the shipped ``Q``: ``Q_z = 16 Q_x,y``, and on tilted legs the exact
+linearisation lets roll and pitch act on z, so the optimal gain spends horizontal error
+on vertical error, which the unmodelled thrust lag keeps producing.
 """
 
 from __future__ import annotations
@@ -68,7 +80,7 @@ import numpy as np
 
 from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.controllers.lqr import LQR
-from flightctl.design import hover_linearization, lqr_gain
+from flightctl.design import hover_linearization
 from flightctl.trajectories import Trajectory
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.airframe import Airframe
@@ -81,6 +93,7 @@ DEFAULT_R_DIAG = (0.1, 1.0, 1.0, 1.0)
 SCHEDULE_TOLERANCE_M = 0.5
 #: Above this reference pitch the Euler-angle model (singular at 90 deg) is refused.
 MAX_REFERENCE_PITCH_RAD = math.radians(80.0)
+_SCHEDULE_TOLERANCE_SQ = SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M
 
 
 # --- the model ---------------------------------------------------------------------------
@@ -273,18 +286,24 @@ def _unit_and_derivatives(v, dv, ddv):
     return e, de, dde, n
 
 
-def flat_reference(airframe: Airframe, samples: list[Reference], t: np.ndarray) -> FlatReference:
-    """``x0, u0`` of flat-output samples (position .. snap, yaw and its two derivatives)."""
+def sample_flat_outputs(trajectory: Trajectory, t: np.ndarray) -> np.ndarray:
+    """``trajectory.reference(t_k)`` as rows ``[p v a j s (3 each), yaw, yaw', yaw'']`` (N, 18)."""
+    reference = trajectory.reference
+    rows = []
+    for tk in t.tolist():
+        r = reference(tk)
+        rows.append((*r.position_m, *r.velocity_m_s, *r.acceleration_m_s2, *r.jerk_m_s3, *r.snap_m_s4,
+                     r.yaw_rad, r.yaw_rate_rad_s, r.yaw_accel_rad_s2))
+    return np.array(rows, dtype=float).reshape(len(rows), 18)
+
+
+def flat_reference(airframe: Airframe, flat: np.ndarray, t: np.ndarray) -> FlatReference:
+    """``x0, u0`` of flat-output samples (rows of :func:`sample_flat_outputs`)."""
     m, g = airframe.mass_kg, airframe.gravity_m_s2
     j = _inertia(airframe)
-    pos = np.array([s.position_m for s in samples], dtype=float)
-    vel = np.array([s.velocity_m_s for s in samples], dtype=float)
-    acc = np.array([s.acceleration_m_s2 for s in samples], dtype=float)
-    jerk = np.array([s.jerk_m_s3 for s in samples], dtype=float)
-    snap = np.array([s.snap_m_s4 for s in samples], dtype=float)
-    yaw = np.array([s.yaw_rad for s in samples], dtype=float)
-    dyaw = np.array([s.yaw_rate_rad_s for s in samples], dtype=float)
-    ddyaw = np.array([s.yaw_accel_rad_s2 for s in samples], dtype=float)
+    flat = np.asarray(flat, dtype=float)
+    pos, vel, acc, jerk, snap = (flat[:, 3 * i : 3 * i + 3] for i in range(5))
+    yaw, dyaw, ddyaw = flat[:, 15], flat[:, 16], flat[:, 17]
 
     force = m * acc
     force[:, 2] += m * g
@@ -299,6 +318,8 @@ def flat_reference(airframe: Airframe, samples: list[Reference], t: np.ndarray) 
     dc = dyaw[:, None] * np.stack((-sy, cy, zero), -1)
     ddc = ddyaw[:, None] * np.stack((-sy, cy, zero), -1) - (dyaw**2)[:, None] * c
     v2 = _cross(b3, c)
+    if not np.all(np.linalg.norm(v2, axis=-1) > 1e-6):
+        raise ValueError("the thrust points along the heading (pitch 90 deg): the yaw is undefined there")
     dv2 = _cross(db3, c) + _cross(b3, dc)
     ddv2 = _cross(ddb3, c) + 2.0 * _cross(db3, dc) + _cross(b3, ddc)
     b2, db2, ddb2, _ = _unit_and_derivatives(v2, dv2, ddv2)
@@ -332,6 +353,8 @@ def flat_reference(airframe: Airframe, samples: list[Reference], t: np.ndarray) 
     torque = j * omega_dot + _cross(omega, j * omega)
     x0 = np.concatenate((pos, np.stack((phi, theta, psi), -1), vel, deta), axis=1)
     u0 = np.concatenate((thrust[:, None], torque), axis=1)
+    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u0))):
+        raise ValueError("the trajectory's flat outputs are not finite")
     return FlatReference(np.asarray(t, dtype=float), x0, u0, acc, eta_ddot, omega, omega_dot)
 
 
@@ -354,7 +377,7 @@ def reference_trajectory(
     :func:`flat_reference`).
     """
     t = _sample_times(trajectory, dt_s, duration_s)
-    ref = flat_reference(airframe, [trajectory.reference(float(tk)) for tk in t], t)
+    ref = flat_reference(airframe, sample_flat_outputs(trajectory, t), t)
     return ref.t, ref.x0, ref.u0
 
 
@@ -512,8 +535,10 @@ class TVLQRDesign:
         """Linearise about the flat reference, discretise, recurse back from ``Q_f``.
 
         ``qf_diag=None``: ``Q_f`` is the hover CARE solution ``P`` (python-control ``lqr``)
-        for ``Q, R``. ``timings_s`` records reference + linearisation, discretisation and
-        Riccati times.
+        for ``Q, R``; its gain is ``hover_gain``, used after the horizon. ``duration_s``
+        defaults to the trajectory's. ``timings_s`` has the wall time of each stage:
+        ``reference`` (sampling and flatness), ``linearization``, ``discretization``,
+        ``hover_care`` and ``riccati``.
         """
         import control
 
@@ -523,7 +548,7 @@ class TVLQRDesign:
         q = np.diag(np.asarray(q_diag, dtype=float))
         r = np.diag(np.asarray(r_diag, dtype=float))
         t = _sample_times(trajectory, dt, duration_s)
-        ref = flat_reference(airframe, [trajectory.reference(float(tk)) for tk in t], t)
+        ref = flat_reference(airframe, sample_flat_outputs(trajectory, t), t)
         t_ref = clock()
         a, b = linearize(airframe, ref.x0[:-1], ref.u0[:-1])
         t_lin = clock()
@@ -532,6 +557,7 @@ class TVLQRDesign:
         a_h, b_h = hover_linearization(airframe)
         k_h, p_h, _ = control.lqr(a_h, b_h, q, r)
         q_final = np.asarray(p_h, dtype=float) if qf_diag is None else np.diag(np.asarray(qf_diag, dtype=float))
+        t_care = clock()
         gains, p0 = riccati_recursion(ad, bd, q * dt, r * dt, q_final)
         t_end = clock()
         return cls(
@@ -548,7 +574,8 @@ class TVLQRDesign:
                 "reference": t_ref - t_start,
                 "linearization": t_lin - t_ref,
                 "discretization": t_disc - t_lin,
-                "riccati": t_end - t_disc,
+                "hover_care": t_care - t_disc,
+                "riccati": t_end - t_care,
                 "total": t_end - t_start,
             },
         )
@@ -571,9 +598,11 @@ class TVLQR:
       designed for, and the tick is the hover LQR's (same weights and guards) on
       ``reference``;
     * its acceleration minus the schedule's is an acceleration offset (what
-      :class:`~flightctl.controllers.integral.IntegralAction` adds), turned into thrust
-      ``m b3 . da`` and an attitude offset ``(-da_y', da_x') / |a + g|`` (``'``: heading
-      frame), to first order. Zero when the reference is the schedule's trajectory.
+      :class:`~flightctl.controllers.integral.IntegralAction` adds, so integral action
+      works when this controller is wrapped like the others), turned to first order into
+      thrust ``m b3 . da`` and the roll/pitch offset that turns ``b3`` by
+      ``(da - b3 (b3 . da)) m / T``. On the schedule's own trajectory it is only the
+      interpolation error of the stored acceleration (<= 6e-4 m/s^2 at 100 Hz).
 
     Guards, as :class:`~flightctl.controllers.lqr.LQR`: the position error is clamped
     (``max_position_error_m``); the translational part of the roll/pitch torques, read as
@@ -616,6 +645,8 @@ class TVLQR:
         self.max_position_error_m = max_position_error_m
         self.tilt_max_rad = tilt_max_rad
         self._cos_tilt_max_sq = math.cos(tilt_max_rad) ** 2
+        self._max_err_sq = max_position_error_m * max_position_error_m
+        self._mass = airframe.mass_kg
         self.hover = LQR(
             airframe, tuple(q_diag), tuple(r_diag), max_position_error_m=max_position_error_m, tilt_max_rad=tilt_max_rad
         )
@@ -629,7 +660,12 @@ class TVLQR:
         self._gains = tuple(self._gain_entry(k) for k in d.gains)
         self._hover_gain = self._gain_entry(d.hover_gain)
         self._n = len(self._gains)
-        self._final = self._samples[-1]  # the hold after the horizon
+        # After the horizon: hold the last nominal position and yaw, at rest, hover thrust.
+        last = table[-1]
+        hold = np.zeros_like(last)
+        hold[[0, 1, 2, 5]] = last[[0, 1, 2, 5]]
+        hold[12] = airframe.mass_kg * airframe.gravity_m_s2
+        self._final = tuple(float(v) for v in hold)
 
     @staticmethod
     def _gain_entry(k: np.ndarray) -> tuple:
@@ -654,74 +690,82 @@ class TVLQR:
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         s = t_s * self.rate_hz + 1e-9
-        if s < self._n:
-            if s > 0.0:
-                k = int(s)
-                f = s - k
-            else:
-                k, f = 0, 0.0
+        if 0.0 < s < self._n:
+            k = int(s)
+            f = s - k
             lo, hi = self._samples[k], self._samples[k + 1]
-            trans_k, rot_k, roll_gain, pitch_gain = self._gains[k]
-            # Cubic Hermite basis for position (slope v dt) and velocity (slope a dt).
-            f2 = f * f
-            h01 = f2 * (3.0 - 2.0 * f)
-            h00 = 1.0 - h01
-            h10 = f * (1.0 - f) * (1.0 - f)
-            h11 = f2 * (f - 1.0)
-            nom = [
-                h00 * lo[i] + h01 * hi[i] + h10 * lo[19 + i] + h11 * hi[19 + i] for i in (0, 1, 2)
-            ]
-            nom_v = [
-                h00 * lo[6 + i] + h01 * hi[6 + i] + h10 * lo[22 + i] + h11 * hi[22 + i] for i in (0, 1, 2)
-            ]
-            g = 1.0 - f
-            lin = [g * lo[i] + f * hi[i] for i in range(3, 6)]
-            lin_rates = [g * lo[i] + f * hi[i] for i in range(9, 19)]
-        else:
-            lo = self._final
-            trans_k, rot_k, roll_gain, pitch_gain = self._hover_gain
-            nom = [lo[0], lo[1], lo[2]]
-            nom_v = [lo[6], lo[7], lo[8]]
-            lin = [lo[3], lo[4], lo[5]]
-            lin_rates = list(lo[9:19])
-        x0, y0, z0 = nom
+            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._gains[k]
+        elif s < self._n:  # before the start: the first sample
+            f = 0.0
+            lo = hi = self._samples[0]
+            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._gains[0]
+        else:  # after the horizon: the final hold and the hover gain
+            f = 0.0
+            lo = hi = self._final
+            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._hover_gain
+        (px_a, py_a, pz_a, roll_a, pitch_a, yaw_a, vx_a, vy_a, vz_a, droll_a, dpitch_a, dyaw_a,
+         thrust_a, tx_a, ty_a, tz_a, ax_a, ay_a, az_a, spx_a, spy_a, spz_a, svx_a, svy_a, svz_a) = lo
+        (px_b, py_b, pz_b, roll_b, pitch_b, yaw_b, vx_b, vy_b, vz_b, droll_b, dpitch_b, dyaw_b,
+         thrust_b, tx_b, ty_b, tz_b, ax_b, ay_b, az_b, spx_b, spy_b, spz_b, svx_b, svy_b, svz_b) = hi
+        # Cubic Hermite for position (slopes v dt) and velocity (slopes a dt); linear otherwise.
+        f2 = f * f
+        h01 = f2 * (3.0 - 2.0 * f)
+        h00 = 1.0 - h01
+        h10 = f * (1.0 - f) * (1.0 - f)
+        h11 = f2 * (f - 1.0)
+        x0 = h00 * px_a + h01 * px_b + h10 * spx_a + h11 * spx_b
+        y0 = h00 * py_a + h01 * py_b + h10 * spy_a + h11 * spy_b
+        z0 = h00 * pz_a + h01 * pz_b + h10 * spz_a + h11 * spz_b
         ref_p = reference.position_m
         if ref_p is None:
             return self.hover.update(t_s, state, reference)
         dx, dy, dz = ref_p[0] - x0, ref_p[1] - y0, ref_p[2] - z0
-        if dx * dx + dy * dy + dz * dz > SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M:
+        if dx * dx + dy * dy + dz * dz > _SCHEDULE_TOLERANCE_SQ:
             return self.hover.update(t_s, state, reference)
-        roll0, pitch0, yaw0 = lin
-        droll0, dpitch0, dyaw0, thrust0, tau0x, tau0y, tau0z, ax0, ay0, az0 = lin_rates
+        vx0 = h00 * vx_a + h01 * vx_b + h10 * svx_a + h11 * svx_b
+        vy0 = h00 * vy_a + h01 * vy_b + h10 * svy_a + h11 * svy_b
+        vz0 = h00 * vz_a + h01 * vz_b + h10 * svz_a + h11 * svz_b
+        roll0 = roll_a + f * (roll_b - roll_a)
+        pitch0 = pitch_a + f * (pitch_b - pitch_a)
+        thrust0 = thrust_a + f * (thrust_b - thrust_a)
+        sr, cr = math.sin(roll0), math.cos(roll0)
+        sp, cp = math.sin(pitch0), math.cos(pitch0)
 
-        af = self.airframe
-        m = af.mass_kg
-        # Acceleration offset of the reference (integral action) -> thrust and attitude.
+        # Acceleration offset of the reference (integral action) -> thrust and attitude,
+        # to first order: dT = m b3.da, d(b3) = (da - b3 (b3.da)) m / T, then the roll and
+        # pitch that turn b3 that way at the nominal yaw. Skipped below 1e-6 m/s^2 (the
+        # interpolation error of the stored acceleration on the shipped trajectories).
         rax, ray, raz = reference.acceleration_m_s2
-        dax, day, daz = rax - ax0, ray - ay0, raz - az0
-        if dax or day or daz:
-            sr, cr = math.sin(roll0), math.cos(roll0)
-            sp, cp = math.sin(pitch0), math.cos(pitch0)
+        dax = rax - ax_a - f * (ax_b - ax_a)
+        day = ray - ay_a - f * (ay_b - ay_a)
+        daz = raz - az_a - f * (az_b - az_a)
+        if (dax * dax + day * day + daz * daz > 1e-12) and thrust0 > 0.0:
+            yaw0 = yaw_a + f * (yaw_b - yaw_a)
             sy, cy = math.sin(yaw0), math.cos(yaw0)
-            b3x, b3y, b3z = cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr
-            thrust0 += m * (b3x * dax + b3y * day + b3z * daz)
-            inv_acc = m / thrust0 if thrust0 > 0.0 else 0.0
-            hx, hy = cy * dax + sy * day, -sy * dax + cy * day
-            roll0 -= hy * inv_acc
-            pitch0 += hx * inv_acc
+            cx, cyh, cz = sp * cr, -sr, cp * cr  # b3 in the heading frame
+            hx, hy = cy * dax + sy * day, cy * day - sy * dax
+            along = cx * hx + cyh * hy + cz * daz
+            scale = self._mass / thrust0
+            thrust0 += self._mass * along
+            dcx, dcy, dcz = (hx - along * cx) * scale, (hy - along * cyh) * scale, (daz - along * cz) * scale
+            roll0 -= dcy / cr
+            pitch0 += (cz * dcx - cx * dcz) / (cr * cr)
 
         (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
         px, py, pz = state.position_m
         vx, vy, vz = state.velocity_m_s
         ex, ey, ez = px - x0, py - y0, pz - z0
         norm_sq = ex * ex + ey * ey + ez * ez
-        if norm_sq > self.max_position_error_m * self.max_position_error_m:
+        if norm_sq > self._max_err_sq:
             scale = self.max_position_error_m / math.sqrt(norm_sq)
             ex, ey, ez = ex * scale, ey * scale, ez * scale
-        evx, evy, evz = vx - nom_v[0], vy - nom_v[1], vz - nom_v[2]
-        er, ep, ew = wrap_pi(roll - roll0), wrap_pi(pitch - pitch0), wrap_pi(yaw - yaw0)
-        edr, edp, edw = droll - droll0, dpitch - dpitch0, dyaw - dyaw0
-        (k0, k1, k2, k3), (r0, r1, r2, r3) = trans_k, rot_k
+        evx, evy, evz = vx - vx0, vy - vy0, vz - vz0
+        er = wrap_pi(roll - roll0)
+        ep = wrap_pi(pitch - pitch0)
+        ew = wrap_pi(yaw - yaw_a - f * (yaw_b - yaw_a))
+        edr = droll - droll_a - f * (droll_b - droll_a)
+        edp = dpitch - dpitch_a - f * (dpitch_b - dpitch_a)
+        edw = dyaw - dyaw_a - f * (dyaw_b - dyaw_a)
         t0 = k0[0] * ex + k0[1] * ey + k0[2] * ez + k0[3] * evx + k0[4] * evy + k0[5] * evz
         t1 = k1[0] * ex + k1[1] * ey + k1[2] * ez + k1[3] * evx + k1[4] * evy + k1[5] * evz
         t2 = k2[0] * ex + k2[1] * ey + k2[2] * ez + k2[3] * evx + k2[4] * evy + k2[5] * evz
@@ -745,11 +789,14 @@ class TVLQR:
         qx, qy = state.attitude_q[1], state.attitude_q[2]
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
         if cos_tilt > 0.0:
-            sr, cr = math.sin(roll0), math.cos(roll0)
-            sp, cp = math.sin(pitch0), math.cos(pitch0)
             lin_z = cp * cr - cp * sr * er - sp * cr * ep
             lin_z = 0.0 if lin_z < 0.0 else 1.0 if lin_z > 1.0 else lin_z
-            tilt_gain = lin_z * cos_tilt / max(cos_tilt * cos_tilt, self._cos_tilt_max_sq)
+            c2 = cos_tilt * cos_tilt
+            tilt_gain = lin_z * cos_tilt / (c2 if c2 > self._cos_tilt_max_sq else self._cos_tilt_max_sq)
         else:
             tilt_gain = 0.0
-        return Wrench(max((thrust0 - u0) * tilt_gain, 0.0), (tau0x - u1, tau0y - u2, tau0z - u3))
+        thrust = (thrust0 - u0) * tilt_gain
+        return Wrench(
+            thrust if thrust > 0.0 else 0.0,
+            (tx_a + f * (tx_b - tx_a) - u1, ty_a + f * (ty_b - ty_a) - u2, tz_a + f * (tz_b - tz_a) - u3),
+        )

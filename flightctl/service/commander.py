@@ -64,7 +64,7 @@ class ServiceParams:
     offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     offboard_loss_land_after_s: float = 5.0  # then land after holding this long (COM_FAIL_ACT_T-like)
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
-    setpoint_extrapolation_s: float = 0.1  # how far a position+velocity setpoint is followed between samples
+    setpoint_extrapolation_s: float = 0.05  # how far a position+velocity setpoint is followed between samples
     max_position_m: float = 100.0  # setpoints beyond this are absurd for this vehicle
     max_speed_m_s: float = 5.0
     max_acceleration_m_s2: float = 15.0
@@ -83,6 +83,7 @@ class _Setpoint:
     reference: Reference | None
     attitude: AttitudeTarget | None
     received_s: float
+    sample_s: float  # the vehicle time the setpoint describes (its stamp, or its arrival)
 
 
 @dataclass
@@ -253,12 +254,20 @@ class Commander:
 
     # -- offboard setpoints -----------------------------------------------------------------
 
-    def offboard_reference(self, reference: Reference) -> None:
-        self._setpoint = _Setpoint(reference, None, self._now_s)
+    def offboard_reference(self, reference: Reference, stamp_s: float | None = None) -> None:
+        """A position-target setpoint. ``stamp_s`` is its ``time_boot_ms`` (vehicle time):
+        when it is plausible (not in the future, not older than the extrapolation window),
+        the setpoint is taken as a trajectory sample at that time, so how late a client's
+        packet lands does not matter; otherwise the arrival time is used."""
+        now = self._now_s
+        sample = now
+        if stamp_s is not None and now - self.params.setpoint_extrapolation_s <= stamp_s <= now:
+            sample = stamp_s
+        self._setpoint = _Setpoint(reference, None, now, sample)
         self._offboard_lost_s = None
 
     def offboard_attitude(self, target: AttitudeTarget) -> None:
-        self._setpoint = _Setpoint(None, target, self._now_s)
+        self._setpoint = _Setpoint(None, target, self._now_s, self._now_s)
         self._offboard_lost_s = None
 
     def check_setpoint(self, position: Vec3 | None, velocity: Vec3 | None, acceleration: Vec3 | None) -> str | None:
@@ -303,7 +312,7 @@ class Commander:
                 return self._hold
             if sp.reference is None:
                 return sp.attitude
-            return self._extrapolated(sp.reference, now_s - sp.received_s)
+            return self._extrapolated(sp.reference, now_s - sp.sample_s)
         if self.landed and mode in (Mode.HOLD, Mode.POSCTL, Mode.LAND):
             return None  # armed and idle on the ground
         if mode is Mode.TAKEOFF:
@@ -323,14 +332,12 @@ class Commander:
         if p is None or v is None or age_s <= 0.0:
             return reference
         dt = min(age_s, self.params.setpoint_extrapolation_s)
-        a = reference.acceleration_m_s2
+        a, j = reference.acceleration_m_s2, reference.jerk_m_s3
+        h2, h3 = 0.5 * dt * dt, dt * dt * dt / 6.0
         return reference._replace(
-            position_m=(
-                p[0] + (v[0] + 0.5 * a[0] * dt) * dt,
-                p[1] + (v[1] + 0.5 * a[1] * dt) * dt,
-                p[2] + (v[2] + 0.5 * a[2] * dt) * dt,
-            ),
-            velocity_m_s=(v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt),
+            position_m=tuple(p[i] + v[i] * dt + a[i] * h2 + j[i] * h3 for i in range(3)),
+            velocity_m_s=tuple(v[i] + a[i] * dt + j[i] * h2 for i in range(3)),
+            acceleration_m_s2=tuple(a[i] + j[i] * dt for i in range(3)),
         )
 
     def _vertical_path(self, target_z: float, speed_m_s: float, then: Mode) -> Reference:

@@ -17,6 +17,7 @@ import math
 import os
 import signal
 import sys
+import time
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -35,6 +36,7 @@ from flightctl.service.commander import (  # noqa: E402
     Mode,
     ServiceParams,
 )
+from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
 from flightctl.types import AttitudeTarget, Reference, VehicleState  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
 from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
@@ -64,6 +66,7 @@ DEFAULT_STREAMS = {
     36: 0.1,  # SERVO_OUTPUT_RAW
     242: 2.0,  # HOME_POSITION
     245: 1.0,  # EXTENDED_SYS_STATE
+    251: 1.0,  # NAMED_VALUE_FLOAT: loop timing (att_late99 us, att_miss, att_cpu99 us)
 }
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
@@ -143,6 +146,8 @@ class Daemon:
         self.stopping = asyncio.Event()
         self.sim_steps = 0
         self.bad_sim_frames = 0
+        self.attitude_stats = LoopStats("attitude", 1.0 / rates.attitude_hz)
+        self._ticker: PreciseTicker | None = None
 
     # -- time and state ------------------------------------------------------------------------
 
@@ -158,11 +163,25 @@ class Daemon:
         )
         self.state = state
         self.commander.on_state(self.now_s, state)
+        if not self.options.lockstep:
+            return  # real time: the precise ticker runs the loops and answers the simulator
         if self.step % self.divider == 0:
+            t0 = time.perf_counter()
             self.control_tick(state)
+            self.attitude_stats.record(self.now_s, self.now_s, time.perf_counter() - t0)
         self.step += 1
         self.send_actuators()
         self.telemetry()
+
+    def on_realtime_tick(self, deadline_s: float) -> None:
+        """Real-time mode: one attitude tick on the wall clock (from :class:`PreciseTicker`)."""
+        started = time.perf_counter()
+        if self.state is None or self._sim_writer is None:
+            return
+        self.control_tick(self.state)
+        self.send_actuators()
+        self.attitude_stats.record(deadline_s, started, time.perf_counter() - started)
+        self.telemetry()  # after the actuators are out: telemetry never delays a motor command
 
     def control_tick(self, state: VehicleState) -> None:
         target = self.commander.target(self.now_s)
@@ -317,7 +336,7 @@ class Daemon:
         except edge.SetpointError as exc:
             self.statustext(SEVERITY_WARNING, str(exc), link=link)
             return
-        self.commander.offboard_reference(reference)
+        self.commander.offboard_reference(reference, msg.time_boot_ms * 1e-3)
 
     def on_attitude_target(self, link: Link, msg) -> None:
         try:
@@ -334,7 +353,9 @@ class Daemon:
 
     def broadcast(self, build) -> None:
         for link in self.links:
-            link.send(build(link.mav))
+            built = build(link.mav)
+            for msg in built if isinstance(built, list) else (built,):
+                link.send(msg)
 
     def statustext(self, severity: int, text: str, link: Link | None = None) -> None:
         raw = text.encode("utf-8")[:50]
@@ -373,7 +394,9 @@ class Daemon:
         if link is None:
             self.broadcast(build)
         else:
-            link.send(build(link.mav))
+            built = build(link.mav)
+            for msg in built if isinstance(built, list) else (built,):
+                link.send(msg)
         return True
 
     def _builders(self):
@@ -427,6 +450,12 @@ class Daemon:
         def extended_sys_state(m):
             return m.extended_sys_state_encode(0, c.landed_state)
 
+        def named_values(m):
+            st = self.attitude_stats.summary()
+            values = (("att_late99", st["lateness_p99_us"]), ("att_miss", st["misses"]), ("att_cpu99", st["compute_p99_us"]))
+            return [m.named_value_float_encode(t_ms, name.encode(), float(v) if math.isfinite(v) else -1.0)
+                    for name, v in values]
+
         def autopilot_version(m):
             return m.autopilot_version_encode(
                 0x1 | 0x2 | 0x4 | 0x80 | 0x100 | 0x400 | 0x8000, 0x01000000, 0, 0, 0,
@@ -434,7 +463,8 @@ class Daemon:
             )
 
         return {0: heartbeat, 1: sys_status, 30: attitude, 31: attitude_quaternion, 32: local_position,
-                33: global_position, 36: servo_output, 242: home, 245: extended_sys_state, 148: autopilot_version}
+                33: global_position, 36: servo_output, 242: home, 245: extended_sys_state, 148: autopilot_version,
+                251: named_values}
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
@@ -454,7 +484,15 @@ class Daemon:
               f"gcs udp {o.gcs_local_port}->{o.gcs_remote[1]}", flush=True)
         sim = asyncio.create_task(self.sim_link())
         beat = asyncio.create_task(self.wall_heartbeat())
+        if not o.lockstep:
+            sys.setswitchinterval(0.0002)  # the ticker thread's handoff should not wait 5 ms for the GIL
+            self._ticker = PreciseTicker(1.0 / self.attitude_stats.period_s, loop, self.on_realtime_tick,
+                                         self.attitude_stats)
+            self._ticker.start()
         await self.stopping.wait()
+        if self._ticker is not None:
+            self._ticker.stop()
+        print(f"flightctl: {self.attitude_stats.line()}", flush=True)
         for task in (sim, beat):
             task.cancel()
         for link in self.links:
