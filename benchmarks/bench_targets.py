@@ -19,6 +19,7 @@ CONFIGS = (
     ("pd", "gains.yaml"),
     ("luukkonen-pd", "gains.yaml"),
     ("lqr", "gains.yaml"),
+    ("se3", "gains.yaml"),
     ("pd", "gains_tracking.yaml"),
 )
 DIAGONAL = np.array([1.0, -1.0, 1.0]) / math.sqrt(3.0)

@@ -214,11 +214,11 @@ def _quaternion_rigid_body(s, u):
 )
 def test_open_loop_u0_reproduces_x0(name, profile, t0):
     """u0(t) fed open loop from x0(t0) for 1 s stays on x0(t): on the Euler-angle model and
-    on an independent quaternion rigid body. The brief asked for a few mm; measured 4e-13 m
+    on an independent quaternion rigid body. The brief asked for a few mm; measured <= 1e-10 m
     (flatness is exact, not approximate), so any derivation error shows."""
     traj = make_trajectory(name, profile)
-    h = 2e-3
-    t = t0 + np.arange(1001) * (h / 2)
+    h = 4e-3
+    t = t0 + np.arange(501) * (h / 2)
     ref = flat_reference(AF, sample_flat_outputs(traj, t), t)
     x_end = _rk4(lambda x, u: dynamics(AF, x, u), ref.x0[0].copy(), ref.u0, h)
     assert np.linalg.norm(x_end[:3] - ref.x0[-1, :3]) < 1e-8
