@@ -24,6 +24,7 @@ import time
 import numpy as np
 import scipy.linalg
 
+from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
 from flightctl.controllers.tvlqr import TVLQR, TVLQRDesign, discretize, linearize, riccati_recursion
@@ -106,31 +107,39 @@ def bench_design(setup) -> None:
 
 
 def bench_tick(setup) -> None:
+    """Ticks along the schedule: each call takes the next 500 Hz time, its (new) reference
+    and a state 1 cm / a few degrees off it, as in flight."""
     af, w = setup.airframe, setup.params.lqr
     traj = make_trajectory("circle", "quintic")
-    t = 3.306  # between two schedule samples
-    ref = traj.reference(t)
-    px, py, pz = ref.position_m
-    attitude = quat_from_euler(0.05, -0.03, 0.01)
-    state = VehicleState((px + 0.01, py - 0.005, pz), ref.velocity_m_s, attitude, (0.1, -0.2, 0.05))
+    ticks = []
+    for i in range(4000):  # 1 s .. 9 s
+        t = 1.0 + i * 0.002
+        ref = traj.reference(t)
+        px, py, pz = ref.position_m
+        attitude = quat_from_euler(0.05, -0.03, 0.01)
+        ticks.append((t, VehicleState((px + 0.01, py - 0.005, pz), ref.velocity_m_s, attitude, (0.1, -0.2, 0.05)), ref))
     tv = TVLQR(af, traj, w.q_diag, w.r_diag)
     lqr = LQR(af, w.q_diag, w.r_diag)
-    print("== tick (controller only; the reference object is reused, so the hover LQR's flatness is cached) ==")
+
+    def timed(step) -> tuple[float, float]:
+        index = [0]
+
+        def call() -> None:
+            i = index[0] = (index[0] + 1) % len(ticks)
+            step(*ticks[i])
+
+        return per_call_us(call)
+
+    print("== tick along the quintic circle (a new reference every call, as in flight) ==")
     for name, ctrl in (("tvlqr", tv), ("lqr", lqr)):
-        med, p99 = per_call_us(lambda: ctrl.update(t, state, ref))
-        print(f"  {name:6s} median {med:6.2f} us   p99 {p99:6.2f} us")
-    tv_pipe = pipeline_for(setup, tv)
-    lqr_pipe = build_pipeline("lqr", af, setup.params)
-    print("== tick + integral action + mixer + lag (the 500 Hz pipeline as make_controller builds it) ==")
-    for name, pipe in (("tvlqr", tv_pipe), ("lqr", lqr_pipe)):
-        clock = [t]
-
-        def tick(pipe=pipe) -> None:
-            clock[0] += 0.002
-            pipe.step(clock[0], state, ref)
-
-        med, p99 = per_call_us(tick)
-        print(f"  {name:6s} median {med:6.2f} us   p99 {p99:6.2f} us")
+        med, p99 = timed(ctrl.update)
+        print(f"  {name:6s} controller                  median {med:6.2f} us   p99 {p99:6.2f} us")
+    for name, pipe in (("tvlqr", pipeline_for(setup, tv)), ("lqr", build_pipeline("lqr", af, setup.params))):
+        pipe.reset()
+        med, p99 = timed(pipe.step)
+        print(f"  {name:6s} + integral + mixer + lag    median {med:6.2f} us   p99 {p99:6.2f} us")
+    med, p99 = per_call_us(lambda: euler_angles_and_rates(ticks[0][1].attitude_q, ticks[0][1].body_rate_rad_s))
+    print(f"  (of which the Euler conversion            median {med:6.2f} us)")
 
 
 def pipeline_for(setup, ctrl: TVLQR) -> ControlPipeline:

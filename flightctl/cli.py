@@ -8,29 +8,10 @@ import math
 import sys
 from collections.abc import Sequence
 
-from flightctl.controllers import CONTROLLERS
+from flightctl.controllers import CONTROLLERS, SETPOINT_CONTROLLERS
 from flightctl.trajectories import PROFILES, TRAJECTORIES
+from sim_bridge.argtypes import finite_float, host_port, port, positive_float
 from sim_bridge.paramfile import ParamError
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
-    return value
-
-
-def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite (got {text})")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--controller", choices=CONTROLLERS, default="pd")
     fly.add_argument("--trajectory", choices=TRAJECTORIES, default="circle")
     fly.add_argument("--profile", choices=PROFILES, default="constant", help="circle velocity profile")
-    fly.add_argument("--duration", type=_positive_float, default=None, metavar="S", help="run length (s)")
+    fly.add_argument("--duration", type=positive_float, default=None, metavar="S", help="run length (s)")
     fly.add_argument(
-        "--start-offset", type=_finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+        "--start-offset", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
         help="initial position minus the trajectory start (m, world frame z up)",
     )
     fly.add_argument("--gains", default=str(DEFAULT_GAINS_PATH), metavar="FILE", help="gains YAML")
@@ -59,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
         help="override one parameter of either file, e.g. motor_time_constant_s=0.072 or pd.attitude_kp=[400,400,100]",
     )
-    fly.add_argument("--ground-z", type=_finite_float, default=None, metavar="Z", help="put a floor at this height")
+    fly.add_argument("--ground-z", type=finite_float, default=None, metavar="Z", help="put a floor at this height")
     fly.add_argument("--plot", metavar="DIR", default=None, help="write the seed 001 figures (PNG) here")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
 
@@ -69,20 +50,20 @@ def build_parser() -> argparse.ArgumentParser:
         description="The MAVLink daemon: TCP client of the simulator (port 4560), UDP links for the offboard "
         "API (14580 -> 14540) and the ground station (18570 -> 14550).",
     )
-    serve.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    serve.add_argument("--controller", choices=SETPOINT_CONTROLLERS, default="pd")
     serve.add_argument("--gains", default=str(DEFAULT_GAINS_PATH), metavar="FILE")
     serve.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE")
     serve.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    serve.add_argument("--sim", default="127.0.0.1:4560", metavar="HOST:PORT", type=_host_port)
-    serve.add_argument("--api-port", type=_port, default=14580, help="local UDP port of the offboard API link")
-    serve.add_argument("--api-remote", type=_host_port, default="127.0.0.1:14540", metavar="HOST:PORT")
-    serve.add_argument("--gcs-port", type=_port, default=18570, help="local UDP port of the ground-station link")
-    serve.add_argument("--gcs-remote", type=_host_port, default="127.0.0.1:14550", metavar="HOST:PORT")
+    serve.add_argument("--sim", default="127.0.0.1:4560", metavar="HOST:PORT", type=host_port)
+    serve.add_argument("--api-port", type=port, default=14580, help="local UDP port of the offboard API link")
+    serve.add_argument("--api-remote", type=host_port, default="127.0.0.1:14540", metavar="HOST:PORT")
+    serve.add_argument("--gcs-port", type=port, default=18570, help="local UDP port of the ground-station link")
+    serve.add_argument("--gcs-remote", type=host_port, default="127.0.0.1:14550", metavar="HOST:PORT")
     serve.add_argument("--no-lockstep", dest="lockstep", action="store_false",
                        help="the simulator runs in real time (clears the lockstep flag it is sent)")
-    serve.add_argument("--takeoff-alt", type=_positive_float, default=1.0, metavar="M", help="MIS_TAKEOFF_ALT (m)")
-    serve.add_argument("--offboard-loss-timeout", type=_positive_float, default=1.0, metavar="S")
-    serve.add_argument("--offboard-loss-land-after", type=_positive_float, default=5.0, metavar="S")
+    serve.add_argument("--takeoff-alt", type=positive_float, default=1.0, metavar="M", help="MIS_TAKEOFF_ALT (m)")
+    serve.add_argument("--offboard-loss-timeout", type=positive_float, default=1.0, metavar="S")
+    serve.add_argument("--offboard-loss-land-after", type=positive_float, default=5.0, metavar="S")
 
     sim = sub.add_parser(
         "sim",
@@ -90,13 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="What to run before connecting QGroundControl, MAVProxy (udp:127.0.0.1:14550) or a MAVSDK "
         "script (udpin://0.0.0.0:14540).",
     )
-    sim.add_argument("--controller", choices=CONTROLLERS, default="pd")
+    sim.add_argument("--controller", choices=SETPOINT_CONTROLLERS, default="pd")
 
     demo = sub.add_parser(
         "demo",
         help="fly the circle helix through the whole MAVLink path (lockstep) and draw the figures",
     )
-    demo.add_argument("--controller", choices=CONTROLLERS, default="lqr")
+    demo.add_argument("--controller", choices=SETPOINT_CONTROLLERS, default="lqr")
     demo.add_argument("--profile", choices=PROFILES, default="constant")
     demo.add_argument("--plot", metavar="DIR", default="out", help="where the figures go (default out/)")
     return parser
@@ -132,23 +113,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     run_demo(args.controller, args.plot, args.profile)
     return 0
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 1-65535 (got {value})")
-    return value
-
-
-def _host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT (got {text!r})")
-    return host, _port(port)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

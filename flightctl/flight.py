@@ -52,10 +52,10 @@ def load_setup(
     return Setup(airframe, params)
 
 
-def build_pipeline(controller: str, airframe: Airframe, params: FlightParams) -> ControlPipeline:
+def build_pipeline(controller: str, airframe: Airframe, params: FlightParams, trajectory=None) -> ControlPipeline:
     """Controller, mixer and lag compensation designed against the airframe model."""
     return ControlPipeline(
-        make_controller(controller, airframe, params),
+        make_controller(controller, airframe, params, trajectory),
         Mixer(airframe),
         MotorLagCompensator(airframe, params.motor_lag_effective_time_constant_s, 1.0 / params.rates.attitude_hz),
     )
@@ -90,7 +90,7 @@ def fly(
         wind=wind,
         ground_z_m=ground_z_m,
     )
-    pipeline = build_pipeline(controller, setup.airframe, setup.params)
+    pipeline = build_pipeline(controller, setup.airframe, setup.params, traj)
     name = trajectory if trajectory != "circle" else f"circle-{profile}"
     return simulate(
         plant,

@@ -58,6 +58,7 @@ from dataclasses import dataclass  # noqa: E402
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from sim_bridge.argtypes import finite_float, non_negative_float, port, positive_float, positive_int
 from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, Airframe, load_airframe  # noqa: E402
 from sim_bridge.paramfile import ParamError  # noqa: E402
 from sim_bridge.plant import ExitStatus, Quadrotor, SafetyLimits, Wind  # noqa: E402
@@ -530,50 +531,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite (got {text})")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _number(text)
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"must be > 0 (got {text})")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = _number(text)
-    if value < 0.0:
-        raise argparse.ArgumentTypeError(f"must be >= 0 (got {text})")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0 (got {value})")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 0-65535 (got {value}; 0 picks a free port)")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="sim_bridge",
@@ -581,29 +538,29 @@ def build_parser() -> argparse.ArgumentParser:
         "(HIL_SENSOR, ODOMETRY, HIL_STATE_QUATERNION out; HIL_ACTUATOR_CONTROLS in), lockstep by default.",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=_port, default=4560, help="TCP port (default 4560, PX4's; 0 picks a free one)")
-    p.add_argument("--physics-rate", type=_positive_int, default=1000, metavar="HZ",
+    p.add_argument("--port", type=port, default=4560, help="TCP port (default 4560, PX4's; 0 picks a free one)")
+    p.add_argument("--physics-rate", type=positive_int, default=1000, metavar="HZ",
                    help="physics steps per sim second, one sensor step each (default 1000)")
-    p.add_argument("--state-rate-hz", type=_positive, default=50.0, metavar="HZ",
+    p.add_argument("--state-rate-hz", type=positive_float, default=50.0, metavar="HZ",
                    help="HIL_STATE_QUATERNION rate; must divide the physics rate (default 50)")
     p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=True,
                    help="advance one step per HIL_ACTUATOR_CONTROLS (default) or run on the wall clock")
     p.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE", help="airframe YAML")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override an airframe parameter (repeatable), e.g. motor_time_constant_s=0.072")
-    p.add_argument("--wind", type=_number, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+    p.add_argument("--wind", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="steady wind (m/s, world ENU: x east, y north, z up)")
-    p.add_argument("--gust", type=_number, nargs=5, default=None, metavar=("X", "Y", "Z", "START", "DURATION"),
+    p.add_argument("--gust", type=finite_float, nargs=5, default=None, metavar=("X", "Y", "Z", "START", "DURATION"),
                    help="1-cosine gust: peak (m/s, ENU), start and duration (s)")
-    p.add_argument("--initial-position", type=_number, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+    p.add_argument("--initial-position", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="start position (m; x east, y north, z up; default 0 0 0, resting on the floor)")
-    p.add_argument("--initial-yaw-deg", type=_number, default=0.0, metavar="DEG",
+    p.add_argument("--initial-yaw-deg", type=finite_float, default=0.0, metavar="DEG",
                    help="start heading, ENU (0 faces east, 90 north)")
-    p.add_argument("--home", type=_number, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
+    p.add_argument("--home", type=finite_float, nargs=3, default=None, metavar=("LAT", "LON", "ALT"),
                    help="geodetic origin (deg, deg, m AMSL; default PX4's SITL home 47.397742 8.545594 488)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
-    p.add_argument("--gyro-noise", type=_non_negative, default=0.0, metavar="STD", help="gyro noise std (rad/s)")
-    p.add_argument("--accel-noise", type=_non_negative, default=0.0, metavar="STD",
+    p.add_argument("--gyro-noise", type=non_negative_float, default=0.0, metavar="STD", help="gyro noise std (rad/s)")
+    p.add_argument("--accel-noise", type=non_negative_float, default=0.0, metavar="STD",
                    help="accelerometer noise std (m/s^2)")
     return p
 

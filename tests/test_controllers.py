@@ -27,6 +27,7 @@ from flightctl.controllers.luukkonen import LuukkonenPD
 from flightctl.controllers.pd import CascadedPD
 from flightctl.flight import build_pipeline, load_setup
 from flightctl.pipeline import MotorLagCompensator
+from flightctl.trajectories import make_trajectory
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.rotation import (
     IDENTITY_Q,
@@ -499,7 +500,7 @@ def test_luukkonen_tracking_at_hover_gives_weight_and_no_torque():
 
 
 def make(name):
-    return make_controller(name, AF, PARAMS)
+    return make_controller(name, AF, PARAMS, make_trajectory("circle") if name == "tvlqr" else None)
 
 
 def tilted_state(position):
@@ -560,7 +561,7 @@ def update_sequence(ctrl):
 
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_reset_makes_a_repeated_sequence_identical(name):
-    pipeline = build_pipeline(name, AF, PARAMS)
+    pipeline = build_pipeline(name, AF, PARAMS, make_trajectory("circle") if name == "tvlqr" else None)
     ctrl = pipeline.controller
     assert isinstance(ctrl, IntegralAction)  # z integral on in the shipped gains: state to reset
     first = update_sequence(ctrl)
@@ -570,3 +571,8 @@ def test_reset_makes_a_repeated_sequence_identical(name):
     second = update_sequence(ctrl)
     assert second == first
     assert second_without_reset != first  # the state carried over really matters
+
+
+def test_tvlqr_without_a_trajectory_is_a_clear_error():
+    with pytest.raises(ValueError, match="known trajectory"):
+        make_controller("tvlqr", AF, PARAMS)

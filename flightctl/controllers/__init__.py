@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from flightctl.controllers.base import Controller
 from flightctl.controllers.geometric import GeometricSE3
+from flightctl.controllers.tvlqr import TVLQR
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
 from flightctl.controllers.luukkonen import LuukkonenPD
@@ -17,21 +18,27 @@ from sim_bridge.airframe import Airframe
 
 if TYPE_CHECKING:
     from flightctl.params import FlightParams
+    from flightctl.trajectories import Trajectory
 
-CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3")
+CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "tvlqr")
+#: Controllers that fly any setpoint; tvlqr designs its gains along one known trajectory.
+SETPOINT_CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3")
 
 
-def make_controller(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
+def make_controller(
+    name: str, airframe: Airframe, params: "FlightParams", trajectory: "Trajectory | None" = None
+) -> Controller:
     """Build controller ``name`` for the airframe model, with gains and rates from ``params``,
-    wrapped in integral action when any integral gain is non-zero."""
-    controller = _make_bare(name, airframe, params)
+    wrapped in integral action when any integral gain is non-zero. ``tvlqr`` needs the
+    ``trajectory`` it will fly: its gains are designed along it at start-up."""
+    controller = _make_bare(name, airframe, params, trajectory)
     gains = params.integral
     if any(gains.ki):
         return IntegralAction(controller, gains.ki, limit_m_s2=gains.limit_m_s2, engage_error_m=gains.engage_error_m)
     return controller
 
 
-def _make_bare(name: str, airframe: Airframe, params: "FlightParams") -> Controller:
+def _make_bare(name: str, airframe: Airframe, params: "FlightParams", trajectory) -> Controller:
     rates = params.rates
     if name == "pd":
         return CascadedPD(
@@ -55,9 +62,15 @@ def _make_bare(name: str, airframe: Airframe, params: "FlightParams") -> Control
             max_position_error_m=w.max_position_error_m,
             tilt_max_rad=params.tilt_max_rad,
         )
+    if name == "tvlqr":
+        if trajectory is None:
+            raise ValueError("tvlqr designs its gains along a known trajectory: fly it with flightctl fly")
+        w = params.lqr
+        return TVLQR(airframe, trajectory, w.q_diag, w.r_diag, rate_hz=rates.position_hz,
+                     tilt_max_rad=params.tilt_max_rad, max_position_error_m=w.max_position_error_m)
     if name == "se3":
         return GeometricSE3(airframe, params.se3, tilt_max_rad=params.tilt_max_rad)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
-__all__ = ["CONTROLLERS", "Controller", "make_controller"]
+__all__ = ["CONTROLLERS", "SETPOINT_CONTROLLERS", "Controller", "make_controller"]

@@ -80,27 +80,30 @@ def attitude_error(q: Quat, q_target: Quat) -> Vec3:
     return (2.0 * ex, 2.0 * ey, 2.0 * ez)
 
 
-def thrust_vector_attitude(
-    force_x: float, force_y: float, force_z: float, yaw_rad: float
-) -> tuple[Quat, Vec3, Vec3, Vec3, float]:
-    """Attitude whose body z axis points along a desired force, with the given yaw.
-
-    Returns ``(q, b1, b2, b3, |F|)``; ``b1`` is the heading axis projected
-    perpendicular to ``b3`` (Mellinger and Kumar 2011).
+def desired_axes(force_x: float, force_y: float, force_z: float, yaw_rad: float) -> tuple[Vec3, Vec3, Vec3, float]:
+    """Body axes ``(b1, b2, b3, |F|)`` of the attitude whose z axis points along a desired
+    force, with the given yaw: ``b3 = F/|F|``, ``b2 = b3 x (cos yaw, sin yaw, 0)`` normalised,
+    ``b1 = b2 x b3`` (the heading projected perpendicular to ``b3``; Mellinger and Kumar 2011).
     """
     norm = math.sqrt(force_x * force_x + force_y * force_y + force_z * force_z)
     b3x, b3y, b3z = force_x / norm, force_y / norm, force_z / norm
     cx, cy = math.cos(yaw_rad), math.sin(yaw_rad)
-    # b2 = b3 x (cos yaw, sin yaw, 0), normalised
     b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
     n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
-    # b1 = b2 x b3
     b1x = b2y * b3z - b2z * b3y
     b1y = b2z * b3x - b2x * b3z
     b1z = b2x * b3y - b2y * b3x
-    q = matrix_to_quat(((b1x, b2x, b3x), (b1y, b2y, b3y), (b1z, b2z, b3z)))
-    return q, (b1x, b1y, b1z), (b2x, b2y, b2z), (b3x, b3y, b3z), norm
+    return (b1x, b1y, b1z), (b2x, b2y, b2z), (b3x, b3y, b3z), norm
+
+
+def thrust_vector_attitude(
+    force_x: float, force_y: float, force_z: float, yaw_rad: float
+) -> tuple[Quat, Vec3, Vec3, Vec3, float]:
+    """:func:`desired_axes` plus the attitude quaternion: ``(q, b1, b2, b3, |F|)``."""
+    b1, b2, b3, norm = desired_axes(force_x, force_y, force_z, yaw_rad)
+    q = matrix_to_quat(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
+    return q, b1, b2, b3, norm
 
 
 def limit_tilt(force_x: float, force_y: float, force_z: float, tilt_max_rad: float, min_force_z: float) -> tuple[float, float, float, bool]:

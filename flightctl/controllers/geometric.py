@@ -70,7 +70,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from flightctl.controllers.base import jerk_body_rates, limit_tilt
+from flightctl.controllers.base import desired_axes, jerk_body_rates, limit_tilt
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.airframe import Airframe
 from sim_bridge.rotation import Quat, Vec3, quat_to_matrix
@@ -181,17 +181,8 @@ class GeometricSE3:
             thrust_n = 0.0
 
         # Desired frame R_d = [b1 b2 b3]: b3 along F, b2 = b3 x b1c, b1 = b2 x b3.
-        f_norm = math.sqrt(fx * fx + fy * fy + fz * fz)
-        b3x, b3y, b3z = fx / f_norm, fy / f_norm, fz / f_norm
-        yaw = reference.yaw_rad
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        b2x, b2y, b2z = -b3z * sy, b3z * cy, b3x * sy - b3y * cy
-        n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
-        b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
-        b1x = b2y * b3z - b2z * b3y
-        b1y = b2z * b3x - b2x * b3z
-        b1z = b2x * b3y - b2y * b3x
-        b1, b2, b3 = (b1x, b1y, b1z), (b2x, b2y, b2z), (b3x, b3y, b3z)
+        b1, b2, b3, f_norm = desired_axes(fx, fy, fz, reference.yaw_rad)
+        (b1x, b1y, b1z), (b2x, b2y, b2z), (b3x, b3y, b3z) = b1, b2, b3
 
         # e_R = 1/2 vee(E - E^T), E = R_d^T R, E_ij = b_i . c_j.
         erx = 0.5 * ((b3x * c2x + b3y * c2y + b3z * c2z) - (b2x * c3x + b2y * c3y + b2z * c3z))
@@ -206,6 +197,8 @@ class GeometricSE3:
         c = f_norm / m
         c_dot = jerk[0] * b3x + jerk[1] * b3y + jerk[2] * b3z
         # The frame's own rate about b3d (from b2d . b1c = 0); odz is its approximation.
+        cy, sy = math.cos(reference.yaw_rad), math.sin(reference.yaw_rad)
+        n2 = math.hypot(b3z, b3x * sy - b3y * cy)  # |b3d x b1c|
         oz = (odx * (b3x * cy + b3y * sy) + yaw_rate * b3z / n2) / n2
         adx = (-(sx * b2x + sy_ * b2y + sz * b2z) - 2.0 * c_dot * odx + c * ody * oz) / c
         ady = ((sx * b1x + sy_ * b1y + sz * b1z) - 2.0 * c_dot * ody - c * odx * oz) / c

@@ -610,8 +610,10 @@ class TVLQR:
     by ``b3z_lin b3z / max(b3z^2, cos^2 tilt_max)`` (zero when inverted), where ``b3z_lin``
     is the vertical thrust fraction the linear model predicts (first order about the
     nominal). This keeps the vertical part of the thrust the linear model asked for; about
-    hover it is ``lqr.py``'s ``1 / cos tilt`` rule. Unlike ``lqr.py`` no gyroscopic term
-    is added: ``u0`` has ``omega x J omega`` and the linearisation its variation.
+    hover it is ``lqr.py``'s ``1 / cos tilt`` rule; ``lqr.py``'s ``cos_ref / cos tilt``
+    would count the first-order tilt effect twice (the gain already has it) and measured
+    1.3x the RMSE on the diamond. Unlike ``lqr.py`` no gyroscopic term is added: ``u0``
+    has ``omega x J omega`` and the linearisation its variation.
     """
 
     name = "tvlqr"
