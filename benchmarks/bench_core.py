@@ -13,12 +13,17 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import statistics
 import time
 
+from dataclasses import replace
+
+from flightctl.controllers import make_controller
 from flightctl.flight import build_pipeline, fly, load_setup
+from flightctl.params import IntegralGains
 from flightctl.trajectories import make_trajectory
 from flightctl.types import VehicleState
 from sim_bridge.plant import Quadrotor
 
 CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
+NO_INTEGRAL = IntegralGains(ki=(0.0, 0.0, 0.0), limit_m_s2=0.0, engage_error_m=0.0)
 BATCH = 50  # calls per timed batch: perf_counter's own cost (~50 ns) stays below 1 %
 
 
@@ -57,6 +62,15 @@ def main() -> None:
 
             med, p99 = per_call_us(tick)
             print(f"{name:13s} tick + mixer + lag (500 Hz)  median {med:6.2f} us   p99 {p99:6.2f} us")
+            bare = make_controller(name, setup.airframe, replace(setup.params, integral=NO_INTEGRAL))
+            mixer = pipeline.mixer
+
+            def bare_tick() -> None:
+                clock[0] += 0.002
+                mixer.rotor_speeds_rad_s(bare.update(clock[0], state, ref))
+
+            med, p99 = per_call_us(bare_tick)
+            print(f"{name:13s} controller + mixer only      median {med:6.2f} us   p99 {p99:6.2f} us")
         for name in CONTROLLERS:
             factors = []
             for _ in range(3):
