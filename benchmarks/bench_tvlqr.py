@@ -18,6 +18,8 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from _timing import per_call_us  # noqa: E402
+
 import statistics
 import time
 
@@ -37,22 +39,8 @@ from flightctl.types import VehicleState
 from sim_bridge.plant import Quadrotor
 from sim_bridge.rotation import quat_from_euler
 
-BATCH = 50  # calls per timed batch: perf_counter's own cost (~50 ns) stays below 1 %
 REPEATS = 5
 CASES = (("circle", "constant"), ("circle", "quintic"), ("diamond", "constant"))
-
-
-def per_call_us(fn, batches: int = 400) -> tuple[float, float]:
-    """Median and p99 of the per-call time (us), timed in batches of BATCH calls."""
-    clock = time.perf_counter
-    samples = []
-    for _ in range(batches):
-        t0 = clock()
-        for _ in range(BATCH):
-            fn()
-        samples.append((clock() - t0) / BATCH * 1e6)
-    samples.sort()
-    return statistics.median(samples), samples[int(0.99 * (len(samples) - 1))]
 
 
 def riccati_with_scipy_solve(ad, bd, qd, rd, p_final):

@@ -60,6 +60,7 @@ class LQR:
         self.max_position_error_m = max_position_error_m
         self.tilt_max_rad = tilt_max_rad
         self._cos_tilt_max = math.cos(tilt_max_rad)
+        self._blocks = _decoupled_blocks(k)
         self._roll_gain = float(k[1, 3])  # roll torque per rad of roll error
         self._pitch_gain = float(k[2, 4])
         self._cached_reference: Reference | None = None
@@ -111,8 +112,19 @@ class LQR:
         )
         # Each input splits into a translational part (position and velocity errors) and
         # a rotational part (angle and rate errors).
-        t0, t1, t2, t3 = (k[0] * e[0] + k[1] * e[1] + k[2] * e[2] + k[6] * e[6] + k[7] * e[7] + k[8] * e[8] for k in self._k)
-        r0, r1, r2, r3 = (k[3] * e[3] + k[4] * e[4] + k[5] * e[5] + k[9] * e[9] + k[10] * e[10] + k[11] * e[11] for k in self._k)
+        if self._blocks is not None:
+            # Diagonal Q and R decouple the hover model into z, x-pitch, y-roll and yaw
+            # chains, so K is block-sparse: 12 products instead of 48.
+            kz, kvz, ky, kvy, kroll, kdroll, kx, kvx, kpitch, kdpitch, kyaw, kdyaw = self._blocks
+            t0, r0 = kz * e[2] + kvz * e[8], 0.0
+            t1, r1 = ky * e[1] + kvy * e[7], kroll * e[3] + kdroll * e[9]
+            t2, r2 = kx * e[0] + kvx * e[6], kpitch * e[4] + kdpitch * e[10]
+            t3, r3 = 0.0, kyaw * e[5] + kdyaw * e[11]
+        else:
+            t0, t1, t2, t3 = (k[0] * e[0] + k[1] * e[1] + k[2] * e[2] + k[6] * e[6] + k[7] * e[7] + k[8] * e[8]
+                              for k in self._k)
+            r0, r1, r2, r3 = (k[3] * e[3] + k[4] * e[4] + k[5] * e[5] + k[9] * e[9] + k[10] * e[10] + k[11] * e[11]
+                              for k in self._k)
         if self._roll_gain > 0.0 and self._pitch_gain > 0.0:
             # Tilt limit: the translational part of the roll/pitch torque acts as an attitude
             # offset (t / K_angle); keep reference attitude plus offset inside the cone.
@@ -138,3 +150,17 @@ class LQR:
             max((f_norm - u0) * tilt_gain, 0.0),
             (-u1 + (izz - iyy) * q * r, -u2 + (ixx - izz) * p * r, -u3 + (iyy - ixx) * p * q),
         )
+
+
+_BLOCK_ENTRIES = ((0, 2), (0, 8), (1, 1), (1, 7), (1, 3), (1, 9), (2, 0), (2, 6), (2, 4), (2, 10), (3, 5), (3, 11))
+
+
+def _decoupled_blocks(k: np.ndarray) -> tuple[float, ...] | None:
+    """The 12 gains of a block-sparse hover K (z; y, roll; x, pitch; yaw), or ``None`` if any
+    other entry is more than 1e-9 of the largest (then the full product is used)."""
+    mask = np.zeros_like(k, dtype=bool)
+    for i, j in _BLOCK_ENTRIES:
+        mask[i, j] = True
+    if np.max(np.abs(k[~mask])) > 1e-9 * np.max(np.abs(k)):
+        return None
+    return tuple(float(k[i, j]) for i, j in _BLOCK_ENTRIES)
