@@ -19,3 +19,30 @@ def per_call_us(fn, batches: int = 400) -> tuple[float, float]:
         samples.append((clock() - t0) / BATCH * 1e6)
     samples.sort()
     return statistics.median(samples), samples[int(0.99 * (len(samples) - 1))]
+
+
+def per_call_distribution_us(fn, n: int = 20000) -> tuple[float, float, float]:
+    """Median, p99 and mean of single calls ``fn(i)`` for i in range(n) (us), with the
+    timer's own cost subtracted and the garbage collector paused. Unlike batches, this
+    separates the common tick from the occasional one (e.g. the 100 Hz position loop)."""
+    import gc
+
+    clock = time.perf_counter_ns
+    empty = []
+    for _ in range(5000):
+        a = clock()
+        b = clock()
+        empty.append(b - a)
+    overhead = statistics.median(empty)
+    samples = []
+    gc.disable()
+    try:
+        for i in range(n):
+            a = clock()
+            fn(i)
+            b = clock()
+            samples.append((b - a - overhead) / 1000.0)
+    finally:
+        gc.enable()
+    samples.sort()
+    return samples[len(samples) // 2], samples[int(0.99 * (len(samples) - 1))], sum(samples) / len(samples)

@@ -10,7 +10,7 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from _timing import per_call_us  # noqa: E402
+from _timing import per_call_distribution_us, per_call_us  # noqa: E402
 
 import statistics
 import time
@@ -37,7 +37,8 @@ def main() -> None:
         plant.reset((0.0, 0.0, 1.0))
         med, p99 = per_call_us(lambda: plant.step(hover))
         print(f"plant RK4 step (1 kHz)               median {med:6.2f} us   p99 {p99:6.2f} us")
-        ref = make_trajectory("circle").reference(3.3)
+        circle = make_trajectory("circle")
+        ref = circle.reference(3.3)
         s = plant.state
         state = VehicleState(s.position_m, s.velocity_m_s, s.attitude_q, s.body_rate_rad_s)
         for name in CONTROLLERS:
@@ -58,7 +59,15 @@ def main() -> None:
                 mixer.rotor_speeds_rad_s(bare.update(clock[0], state, ref))
 
             med, p99 = per_call_us(bare_tick)
-            print(f"{name:13s} controller + mixer only      median {med:6.2f} us   p99 {p99:6.2f} us")
+            print(f"{name:13s} controller + mixer only      median {med:6.2f} us   p99 {p99:6.2f} us  (batches)")
+            refs = [circle.reference(0.002 * i) for i in range(20000)]
+
+            def flight_tick(i: int) -> None:  # a new reference every tick, as in flight
+                mixer.rotor_speeds_rad_s(bare.update(0.002 * i, state, refs[i]))
+
+            bare.reset()
+            med, p99, mean = per_call_distribution_us(flight_tick, len(refs))
+            print(f"{name:13s} controller + mixer, per call median {med:6.2f} us   p99 {p99:6.2f} us   mean {mean:6.2f} us")
         for name in CONTROLLERS:
             factors = []
             for _ in range(3):
