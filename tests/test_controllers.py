@@ -576,3 +576,13 @@ def test_reset_makes_a_repeated_sequence_identical(name):
 def test_tvlqr_without_a_trajectory_is_a_clear_error():
     with pytest.raises(ValueError, match="known trajectory"):
         make_controller("tvlqr", AF, PARAMS)
+
+
+@pytest.mark.parametrize("rpy", [(0.3, -0.2, 1.0), (-1.2, 0.7, -2.5), (0.0, 0.0, 3.1)])
+def test_euler_angles_of_axes_match_the_quaternion_route(rpy):
+    from flightctl.controllers.base import euler_angles_of_axes
+    from sim_bridge.rotation import quat_to_matrix
+
+    r = quat_to_matrix(quat_from_euler(*rpy))
+    b1, b2, b3 = ((r[0][0], r[1][0], r[2][0]), (r[0][1], r[1][1], r[2][1]), (r[0][2], r[1][2], r[2][2]))
+    assert euler_angles_of_axes(b1, b2, b3) == pytest.approx(rpy, abs=1e-12)

@@ -28,7 +28,13 @@ import math
 
 import numpy as np
 
-from flightctl.controllers.base import euler_angles_and_rates, jerk_body_rates, thrust_vector_attitude
+from flightctl.controllers.base import (
+    desired_axes,
+    euler_angles_and_rates,
+    euler_angles_of_axes,
+    euler_rates,
+    jerk_body_rates,
+)
 from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.airframe import Airframe
@@ -76,11 +82,12 @@ class LQR:
         m, g = self.airframe.mass_kg, self.airframe.gravity_m_s2
         ax, ay, az = reference.acceleration_m_s2
         fz = max(m * (az + g), 0.1 * m * g)
-        q_ref, b1, b2, b3, f_norm = thrust_vector_attitude(m * ax, m * ay, fz, reference.yaw_rad)
+        b1, b2, b3, f_norm = desired_axes(m * ax, m * ay, fz, reference.yaw_rad)
         rates_ref = jerk_body_rates(reference.jerk_m_s3, reference.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
-        angles, euler_rates = euler_angles_and_rates(q_ref, rates_ref)
+        angles = euler_angles_of_axes(b1, b2, b3)
+        euler_rate = euler_rates(angles[0], angles[1], rates_ref)
         self._cached_reference = reference
-        self._cached_nominal = (f_norm, b3[2], (*angles, *euler_rates))
+        self._cached_nominal = (f_norm, b3[2], (*angles, *euler_rate))
         return self._cached_nominal
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
