@@ -36,6 +36,7 @@ from flightctl.service.commander import (  # noqa: E402
     Mode,
     ServiceParams,
 )
+from flightctl.service.parameters import ParameterService  # noqa: E402
 from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
 from flightctl.types import AttitudeTarget, Reference, VehicleState  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
@@ -148,6 +149,7 @@ class Daemon:
         self.bad_sim_frames = 0
         self.attitude_stats = LoopStats("attitude", 1.0 / rates.attitude_hz)
         self._ticker: PreciseTicker | None = None
+        self.parameters = ParameterService(self)  # PARAM_* messages (flightctl.service.parameters)
 
     # -- time and state ------------------------------------------------------------------------
 
@@ -272,6 +274,8 @@ class Daemon:
         )
 
     def on_gcs_message(self, link: Link, msg) -> None:
+        if self.parameters.handle(link, msg):  # between ticks: changes apply before the next one
+            return
         mid = msg.get_msgId()
         if mid == 76 or mid == 75:  # COMMAND_LONG, COMMAND_INT
             if not self._for_us(msg):

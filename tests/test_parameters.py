@@ -1,0 +1,365 @@
+"""The MAVLink parameter protocol: the store's rules (pure), then the protocol over real UDP
+sockets against the real daemon and plant in lockstep, then MAVProxy's ``param`` commands.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from flightctl.flight import load_setup
+from flightctl.launch import Ports, start_processes, start_stack
+from flightctl.service.commander import ServiceParams
+from flightctl.service.parameters import (
+    CONTROLLER_CHOICES,
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
+    PARAMETERS,
+    ParameterStore,
+    decode_value,
+    encode_value,
+)
+
+os.environ.setdefault("MAVLINK20", "1")
+
+ARM, TAKEOFF_CMD, SET_MODE = 400, 22, 176
+OFFBOARD = 6 << 16
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return load_setup()
+
+
+@pytest.fixture()
+def store(setup):
+    return ParameterStore(setup, ServiceParams(), "pd")
+
+
+# -- the store (pure) ---------------------------------------------------------------------------------
+
+
+def test_names_are_short_unique_and_indices_stable():
+    names = [s.name16 for s in PARAMETERS]
+    assert len(set(names)) == len(names)
+    assert all(len(n) <= 16 and n == n.upper() for n in names)
+    assert ParameterStore.index_of("MIS_TAKEOFF_ALT") == 0  # position in the table
+    for i, name in enumerate(names):
+        assert ParameterStore.index_of(name) == i
+    for required in ("MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "COM_OBL_LAND_T", "COM_DISARM_LAND", "PD_POS_KP_X",
+                     "PD_ATT_KD_Y", "LQR_Q_X", "LQR_R_T", "INT_KI_Z", "CTRL_SEL", "RATE_ATT_HZ", "RATE_POS_HZ",
+                     "TILT_MAX_DEG", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST"):
+        assert required in names
+    assert sum(n.startswith("LQR_Q_") for n in names) == 12 and sum(n.startswith("LQR_R_") for n in names) == 4
+
+
+def test_initial_values_come_from_the_yaml_and_service_params(setup, store):
+    p = setup.params
+    assert store.get("PD_POS_KP_X") == p.pd_position.kp[0] == 17.0
+    assert store.get("PD_POS_KD_Z") == p.pd_position.kd[2]
+    assert store.get("LQR_Q_Z") == p.lqr.q_diag[2] and store.get("LQR_R_T") == p.lqr.r_diag[0]
+    assert store.get("INT_KI_Z") == p.integral.ki[2]
+    assert store.get("RATE_ATT_HZ") == 500 and store.get("RATE_POS_HZ") == 100
+    assert store.get("TILT_MAX_DEG") == pytest.approx(35.0)
+    assert store.get("MIS_TAKEOFF_ALT") == 1.0 and store.get("COM_OF_LOSS_T") == 1.0
+    assert CONTROLLER_CHOICES[store.get("CTRL_SEL")] == "pd"
+    for spec, value in zip(PARAMETERS, store.values):  # every default is inside its declared range
+        assert spec.minimum <= value <= spec.maximum, spec.name16
+    # the values round-trip to the same dataclasses
+    assert store.flight_params() == p
+    assert store.service_params() == ServiceParams()
+
+
+def test_sets_are_checked_for_range_type_and_armed(store):
+    assert store.set("PD_POS_KP_X", 4.0, armed=True) == (True, None)
+    assert store.flight_params().pd_position.kp == (4.0, 17.0, 12.0)
+    ok, why = store.set("PD_POS_KP_X", 1000.0, armed=False)
+    assert not ok and "outside" in why and store.get("PD_POS_KP_X") == 4.0
+    for bad in (math.nan, math.inf, "3", None, True):
+        assert store.set("MIS_TAKEOFF_ALT", bad, armed=False)[0] is False
+    assert store.set("MIS_TAKEOFF_ALT", 1.5, armed=False, param_type="INT32") == (
+        False, "MIS_TAKEOFF_ALT: wrong type INT32, is REAL32")
+    assert store.set("CTRL_SEL", 2.5, armed=False)[0] is False  # not an integer
+    assert store.set("CTRL_SEL", 2, armed=False, param_type="REAL32")[0] is False
+    ok, why = store.set("CTRL_SEL", 2, armed=True)
+    assert not ok and "read-only while armed" in why
+    assert store.set("CTRL_SEL", 2, armed=False, param_type="INT32") == (True, None)
+    assert store.controller == "lqr"
+    assert store.set("CTRL_SEL", 4, armed=False)[0] is False
+    assert store.set("LQR_R_T", 0.0, armed=False)[0] is False  # R stays positive definite
+    assert store.set("MIS_TAKEOFF_ALT", 1.5, armed=True) == (True, None)
+    assert store.service_params().takeoff_alt_m == 1.5
+
+
+def test_loop_rates_must_divide(store):
+    assert store.set("RATE_ATT_HZ", 300, armed=False)[0] is False  # 1000 / 300 is not whole
+    ok, why = store.set("RATE_ATT_HZ", 125, armed=False)  # divides 1000 but not a multiple of 100
+    assert not ok and "RATE_POS_HZ" in why
+    assert store.set("RATE_POS_HZ", 50, armed=False) == (True, None)
+    assert store.set("RATE_ATT_HZ", 250, armed=False) == (True, None)
+    assert store.set("RATE_POS_HZ", 300, armed=False)[0] is False
+    rates = store.flight_params().rates
+    assert (rates.attitude_hz, rates.position_hz, rates.physics_per_attitude) == (250.0, 50.0, 4)
+    assert store.set("RATE_ATT_HZ", 500, armed=True)[0] is False
+
+
+def test_int32_travels_bytewise():
+    spec = PARAMETERS[ParameterStore.index_of("CTRL_SEL")]
+    raw = encode_value(spec, 3)
+    assert struct.pack("<f", raw) == struct.pack("<i", 3)
+    assert decode_value(MAV_PARAM_TYPE_INT32, raw) == 3
+    assert decode_value(MAV_PARAM_TYPE_REAL32, 1.5) == 1.5
+
+
+# -- the protocol over real sockets --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stack():
+    s = start_stack()
+    yield s
+    s.stop()
+
+
+def _name(msg) -> str:
+    return msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+
+
+def _value(msg):
+    return decode_value(msg.param_type, msg.param_value)
+
+
+def param_set(client, name: str, value, param_type: int = MAV_PARAM_TYPE_REAL32, target=(1, 1)):
+    raw = struct.unpack("<f", struct.pack("<i", value))[0] if param_type == MAV_PARAM_TYPE_INT32 else float(value)
+    return _ask(client, client.mav.param_set_encode(target[0], target[1], name.encode(), raw, param_type),
+                lambda m: _name(m) == name)
+
+
+def _ask(client, msg, cond):
+    """Send ``msg`` and wait for the PARAM_VALUE ``cond`` accepts, resending as a ground station
+    does (a client that has not read its socket for a while may have a full receive buffer,
+    and the kernel drops what comes next)."""
+    for _ in range(3):
+        client.send(msg)
+        try:
+            return client.wait("PARAM_VALUE", 2.0, cond)
+        except TimeoutError:
+            continue
+    raise TimeoutError(f"no PARAM_VALUE for {msg}")
+
+
+def said(client, needle: str) -> None:
+    """A STATUSTEXT containing ``needle`` has come (it may precede the PARAM_VALUE waited for)."""
+    if not any(needle in t for t in client.statustexts):
+        client.wait("STATUSTEXT", 5.0, lambda m: needle in m.text)
+    client.statustexts.clear()
+
+
+def param_read(client, name: str = "", index: int = -1):
+    return _ask(client, client.mav.param_request_read_encode(1, 1, name.encode(), index),
+                lambda m: _name(m) == name if index < 0 else m.param_index == index)
+
+
+def test_list_returns_every_parameter_once(stack):
+    gcs = stack.gcs
+    gcs.send(gcs.mav.param_request_list_encode(1, 1))
+    seen = {}
+    first = gcs.wait("PARAM_VALUE", 5.0)
+    seen[first.param_index] = first
+    while len(seen) < first.param_count:
+        msg = gcs.wait("PARAM_VALUE", 2.0)
+        assert msg.param_index not in seen, f"{_name(msg)} twice"
+        seen[msg.param_index] = msg
+    assert first.param_count == len(PARAMETERS)
+    assert sorted(seen) == list(range(len(PARAMETERS)))
+    for i, spec in enumerate(PARAMETERS):
+        msg = seen[i]
+        assert _name(msg) == spec.name16 and msg.param_count == len(PARAMETERS)
+        assert msg.param_type == (MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32)
+    assert _value(seen[ParameterStore.index_of("RATE_ATT_HZ")]) == 500
+    assert _value(seen[ParameterStore.index_of("PD_POS_KP_X")]) == pytest.approx(17.0)
+
+
+def test_read_by_name_and_index_and_refusals(stack):
+    gcs = stack.gcs
+    by_name = param_read(gcs, "COM_OF_LOSS_T")
+    assert by_name.param_index == ParameterStore.index_of("COM_OF_LOSS_T") and _value(by_name) == pytest.approx(1.0)
+    by_index = param_read(gcs, index=ParameterStore.index_of("RATE_POS_HZ"))
+    assert _name(by_index) == "RATE_POS_HZ" and _value(by_index) == 100
+    # unknown name: a STATUSTEXT, no PARAM_VALUE
+    gcs.send(gcs.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1))
+    said(gcs, "unknown parameter NO_SUCH_PARAM")
+    # set round trip, then refusals that keep the value and say why
+    echo = param_set(gcs, "GF_MAX_HOR_DIST", 25.0)
+    assert _value(echo) == 25.0 and echo.param_index == ParameterStore.index_of("GF_MAX_HOR_DIST")
+    assert _value(param_read(gcs, "GF_MAX_HOR_DIST")) == 25.0
+    echo = param_set(gcs, "GF_MAX_HOR_DIST", -5.0)
+    assert _value(echo) == 25.0
+    said(gcs, "outside")
+    echo = param_set(gcs, "GF_MAX_HOR_DIST", 30, MAV_PARAM_TYPE_INT32)  # wrong type
+    assert _value(echo) == 25.0 and echo.param_type == MAV_PARAM_TYPE_REAL32
+    said(gcs, "wrong type")
+    echo = param_set(gcs, "RATE_ATT_HZ", 300, MAV_PARAM_TYPE_INT32)
+    assert _value(echo) == 500
+    said(gcs, "divide")
+    # a set for another system is ignored
+    gcs.send(gcs.mav.param_set_encode(42, 1, b"GF_MAX_HOR_DIST", 99.0, MAV_PARAM_TYPE_REAL32))
+    assert _value(param_read(gcs, "GF_MAX_HOR_DIST")) == 25.0
+
+
+def _wait_armed(client, armed: bool):
+    client.wait("HEARTBEAT", 10.0, lambda m: bool(m.base_mode & 128) == armed and m.get_srcSystem() == 1)
+
+
+def _step_time(api, east_m: float, timeout_sim_s: float = 12.0) -> float:
+    """Sim seconds for the vehicle to cover 90 % of an offboard step from its position to
+    ``east_m`` (NED y, east: the controller's x axis)."""
+    start_y = api.local_position().y
+    target = start_y + 0.9 * (east_m - start_y)
+    t0 = api.sim_ms
+    end_ms = t0 + timeout_sim_s * 1000.0
+    while api.sim_ms < end_ms:
+        msgs = api.poll()
+        if any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
+            api.position_ned(0.0, east_m, -1.0)
+            y = api.local_position().y
+            if (y - target) * (east_m - start_y) >= 0.0:
+                return (api.sim_ms - t0) / 1000.0
+    return math.inf
+
+
+def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
+    api, gcs = stack.api, stack.gcs
+    assert _value(param_set(gcs, "MIS_TAKEOFF_ALT", 1.5)) == 1.5
+    assert api.command(ARM, 1).result == 0
+    _wait_armed(api, True)
+    # CTRL_SEL is read-only while armed: refused, value kept, STATUSTEXT says why
+    echo = param_set(gcs, "CTRL_SEL", 2, MAV_PARAM_TYPE_INT32)
+    assert _value(echo) == 0
+    said(gcs, "read-only while armed")
+    assert api.command(TAKEOFF_CMD).result == 0  # NaN altitude: MIS_TAKEOFF_ALT
+    api.wait("LOCAL_POSITION_NED", 30.0, lambda m: abs(m.z + 1.5) < 0.02 and abs(m.vz) < 0.05)
+    api.fly_for(1.0)
+    assert api.local_position().z == pytest.approx(-1.5, abs=0.03)
+    # offboard at 1 m, then a 1 m step east with the stock gain (PD_POS_KP_X = 17)
+    api.position_ned(0.0, 0.0, -1.0)
+    assert api.command(SET_MODE, 1, 6, 0).result == 0
+    api.fly_for(3.0, lambda: api.position_ned(0.0, 0.0, -1.0))
+    stiff = _step_time(api, 1.0)
+    api.fly_for(2.0, lambda: api.position_ned(0.0, 1.0, -1.0))
+    # softer gain, set in flight (swapped in between ticks): the step back is slower
+    assert _value(param_set(gcs, "PD_POS_KP_X", 4.0)) == 4.0
+    soft = _step_time(api, 0.0)
+    assert math.isfinite(stiff) and stiff < 4.0
+    assert soft >= 1.5 * stiff, (stiff, soft)
+    pos = api.local_position()
+    assert abs(pos.z + 1.0) < 0.05  # the swap did not upset the height hold
+
+
+# -- MAVProxy --------------------------------------------------------------------------------------------
+
+MAVPROXY = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
+
+
+class Console:
+    """MAVProxy's stdout, collected on a thread (as in test_mavproxy.py)."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+        self.text = ""
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:  # type: ignore[union-attr]
+            self.text += line
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")  # type: ignore[union-attr]
+        self.proc.stdin.flush()  # type: ignore[union-attr]
+
+    def wait_for(self, needle: str, timeout_s: float = 15.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while needle not in self.text:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"MAVProxy never printed {needle!r}; output:\n{self.text[-2000:]}")
+            time.sleep(0.05)
+
+
+@pytest.mark.skipif(not os.path.exists(MAVPROXY), reason="MAVProxy is not installed")
+def test_mavproxy_param_show_and_set():
+    ports = Ports.free()
+    procs = start_processes(ports, lockstep=False, serve_args=("--no-lockstep",))
+    proxy = subprocess.Popen(
+        [sys.executable, MAVPROXY, f"--master=udp:127.0.0.1:{ports.gcs_remote}", "--no-state"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=os.environ.get("TMPDIR", "/tmp"),
+    )
+    console = Console(proxy)
+    try:
+        console.wait_for("Mode LOITER")
+        console.wait_for(f"Received {len(PARAMETERS)} parameters", 30.0)  # after its FTP attempt
+        console.send("param show MIS_TAKEOFF_ALT")
+        console.wait_for("MIS_TAKEOFF_ALT  1.0")
+        console.send("param show CTRL_SEL")
+        console.wait_for(f"{'CTRL_SEL':<16} 0\n")  # INT32, decoded bytewise (autopilot PX4)
+        console.send("param set MIS_TAKEOFF_ALT 1.2")
+        deadline = time.monotonic() + 10.0
+        while "MIS_TAKEOFF_ALT  1.2" not in console.text:  # the echo updates MAVProxy's copy
+            assert time.monotonic() < deadline, console.text[-2000:]
+            console.send("param show MIS_TAKEOFF_ALT")
+            time.sleep(0.5)
+        assert "Failed to set" not in console.text
+    finally:
+        try:
+            console.send("exit")
+        except (BrokenPipeError, OSError):
+            pass
+        try:
+            proxy.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proxy.kill()
+        procs.stop()
+
+
+def test_lqr_weights_are_recomputed_off_the_tick_and_swapped_whole(setup):
+    """In-process (no sockets): an LQR weight set answers at once with the echo, the Riccati
+    solution is computed in the executor, and the finished pipeline replaces the old one
+    whole; the old pipeline object is never modified."""
+    import asyncio
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from flightctl.service.daemon import Daemon, ServeOptions
+
+    sent = []
+
+    class FakeLink:
+        mav = mavlink.MAVLink(None)
+
+        def send(self, msg):
+            sent.append(msg)
+
+    async def run():
+        d = Daemon(setup, ServeOptions(controller="lqr"))
+        d.links = [FakeLink()]
+        old = d.pipeline
+        old_k = old.controller.inner.gain_matrix.copy()
+        msg = FakeLink.mav.param_set_encode(1, 1, b"LQR_Q_X", 8.0e-3, MAV_PARAM_TYPE_REAL32)
+        d.on_gcs_message(d.links[0], msg)
+        assert sent[-1].get_type() == "PARAM_VALUE" and sent[-1].param_value == pytest.approx(8.0e-3)
+        assert d.pipeline is old  # not yet: the design runs off the tick
+        await d.parameters.pending
+        await asyncio.sleep(0)  # the done-callback runs in the loop, between ticks
+        assert d.pipeline is not old
+        assert (old.controller.inner.gain_matrix == old_k).all()
+        new_k = d.pipeline.controller.inner.gain_matrix
+        assert abs(new_k[:, 0]).max() > 1.5 * abs(old_k[:, 0]).max()  # heavier x weight: stiffer x gain
+
+    asyncio.run(run())
