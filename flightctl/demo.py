@@ -78,16 +78,22 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
     setpoint(-1.0)
     _expect_ack(api, SET_MODE, 1, 6, 0)  # OFFBOARD
     api.fly_for(5.0, lambda: setpoint(-1.0))
-    t0_ms = api.sim_ms  # the helix starts now, on the vehicle's clock
+    # The helix starts at the next position sample's vehicle time. (Starting at "the newest
+    # time seen" would let another stream's stamp set the phase, and the first helix sample
+    # would then be one 50 Hz sample late in some runs and not in others.)
+    start_ms = api.sim_ms
+    t0_ms = math.inf
     rows = []
     duration_s = traj.duration_s + 2.0
     deadline = time.monotonic() + 120.0
-    while api.sim_ms - t0_ms < duration_s * 1000.0:
+    while t0_ms == math.inf or api.sim_ms - t0_ms < duration_s * 1000.0:
         if time.monotonic() > deadline:
             raise TimeoutError("the vehicle's clock stopped during the helix")
         for msg in api.poll():
-            if msg.get_type() != "LOCAL_POSITION_NED":
+            if msg.get_type() != "LOCAL_POSITION_NED" or msg.time_boot_ms <= start_ms:
                 continue
+            if t0_ms == math.inf:
+                t0_ms = msg.time_boot_ms
             t = (msg.time_boot_ms - t0_ms) * 1e-3
             setpoint(t)  # a trajectory sample: the vehicle follows it until the next one
             here = traj.reference(t)
@@ -113,7 +119,9 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
 
 
 def run_demo(controller: str = "lqr", out_dir: str | None = "out", profile: str = "constant") -> DemoResult:
-    stack = start_stack(controller)
+    # Lockstep capped at 2x real time, so the bundled client, which lives on the wall clock,
+    # keeps up with the vehicle and the flight is the same however busy the machine is.
+    stack = start_stack(controller, sim_args=("--max-speed", "2"))
     try:
         result = fly_helix(stack.api, controller, profile)
     finally:

@@ -113,6 +113,7 @@ class SimConfig:
     gyro_noise_rad_s: float = 0.0
     accel_noise_m_s2: float = 0.0
     seed: int = 0
+    max_speed: float = 0.0  # lockstep real-time-factor cap (0: as fast as the CPU allows)
 
     @property
     def state_divider(self) -> int:
@@ -357,6 +358,8 @@ class SimServer:
         self.closing = False
         self._unlocked = asyncio.Event()  # set while not in lockstep (the wall clock drives)
         self._unlocked.set()
+        self._pace_origin = (0.0, 0)  # (wall s, sim us) when lockstep engaged, for --max-speed
+        self._paced = False
 
     # connection events
 
@@ -435,8 +438,30 @@ class SimServer:
         if not self.lockstep_active:
             self.lockstep_active = True
             self._unlocked.clear()
+            self._pace_origin = (self.last_actuator_wall_s, self.sim.time_usec)
             self.log(f"sim_bridge: lockstep engaged at t = {self.sim.time_usec / 1e6:.3f} s")
         if self.answered == self.sent:
+            delay = self._pace_delay_s()
+            if delay > 0.0:
+                # --max-speed: ahead of the real-time-factor cap, so hold the step (a client
+                # that lives on the wall clock then keeps up with the vehicle).
+                if not self._paced:
+                    self._paced = True
+                    asyncio.get_running_loop().call_later(delay, self._paced_step)
+                return
+            self.sim.advance()
+            self._send_step()
+
+    def _pace_delay_s(self) -> float:
+        if self.cfg.max_speed <= 0.0:
+            return 0.0
+        wall0, sim0_us = self._pace_origin
+        due = wall0 + (self.sim.time_usec - sim0_us) * 1e-6 / self.cfg.max_speed
+        return due - time.perf_counter()
+
+    def _paced_step(self) -> None:
+        self._paced = False
+        if self.lockstep_active and self.answered == self.sent and self.link is not None:
             self.sim.advance()
             self._send_step()
 
@@ -543,6 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics steps per sim second, one sensor step each (default 1000)")
     p.add_argument("--state-rate-hz", type=positive_float, default=50.0, metavar="HZ",
                    help="HIL_STATE_QUATERNION rate; must divide the physics rate (default 50)")
+    p.add_argument("--max-speed", type=non_negative_float, default=0.0, metavar="FACTOR",
+                   help="in lockstep, run at most FACTOR times real time (default 0: as fast as possible); "
+                   "lets clients that live on the wall clock keep up")
     p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=True,
                    help="advance one step per HIL_ACTUATOR_CONTROLS (default) or run on the wall clock")
     p.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE", help="airframe YAML")
@@ -596,6 +624,7 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         physics_rate_hz=args.physics_rate,
         state_rate_hz=args.state_rate_hz,
         lockstep=args.lockstep,
+        max_speed=args.max_speed,
         wind=wind,
         initial_position_m=position,
         initial_yaw_rad=math.radians(args.initial_yaw_deg),

@@ -123,7 +123,10 @@ def test_int32_travels_bytewise():
 
 @pytest.fixture(scope="module")
 def stack():
-    s = start_stack()
+    # At most 2x real time: the step test's client lives on the wall clock and must keep
+    # streaming setpoints within the 1 s (sim) offboard-loss timeout while it also sets
+    # parameters, even on a loaded CI machine.
+    s = start_stack(sim_args=("--max-speed", "2"))
     yield s
     s.stop()
 

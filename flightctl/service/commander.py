@@ -64,7 +64,7 @@ class ServiceParams:
     offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     offboard_loss_land_after_s: float = 5.0  # then land after holding this long (COM_FAIL_ACT_T-like)
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
-    setpoint_extrapolation_s: float = 0.05  # how far a position+velocity setpoint is followed between samples
+    setpoint_extrapolation_s: float = 0.2  # how far a position+velocity setpoint is followed between samples
     max_position_m: float = 100.0  # setpoints beyond this are absurd for this vehicle
     max_speed_m_s: float = 5.0
     max_acceleration_m_s2: float = 15.0
