@@ -13,7 +13,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from _timing import per_call_distribution_us, per_call_us  # noqa: E402
 
 import statistics
-import time
 
 from dataclasses import replace
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import time
 
 import pytest
 
@@ -16,7 +15,6 @@ from flightctl.client import NAN
 from flightctl.launch import start_stack
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 HOLD = (4 << 16) | (3 << 24)
 OFFBOARD = 6 << 16

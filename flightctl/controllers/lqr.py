@@ -92,7 +92,6 @@ class LQR:
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         af = self.airframe
-        m, g = af.mass_kg, af.gravity_m_s2
         f_norm, cos_tilt_ref, (roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r) = self._reference_state(reference)
         (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
         px, py, pz = state.position_m

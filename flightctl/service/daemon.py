@@ -33,12 +33,11 @@ from flightctl.service.commander import (  # noqa: E402
     SEVERITY_WARNING,
     UNSUPPORTED,
     Commander,
-    Mode,
     ServiceParams,
 )
 from flightctl.service.parameters import ParameterService  # noqa: E402
 from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
-from flightctl.types import AttitudeTarget, Reference, VehicleState  # noqa: E402
+from flightctl.types import AttitudeTarget, VehicleState  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
 from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
