@@ -8,40 +8,15 @@ before it has seen the vehicle, so commands are fed on its prompt once the vehic
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
-import threading
-import time
 
 import pytest
+from mavproxy_console import MAVPROXY, Console
 
 from flightctl.launch import Ports, start_processes
 
-MAVPROXY = shutil.which("mavproxy.py") or os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
 pytestmark = pytest.mark.skipif(not os.path.exists(MAVPROXY), reason="MAVProxy is not installed")
-
-
-class Console:
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.proc = proc
-        self.text = ""
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:  # type: ignore[union-attr]
-            self.text += line
-
-    def send(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")  # type: ignore[union-attr]
-        self.proc.stdin.flush()  # type: ignore[union-attr]
-
-    def wait_for(self, needle: str, timeout_s: float = 15.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while needle not in self.text:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"MAVProxy never printed {needle!r}; output:\n{self.text[-2000:]}")
-            time.sleep(0.05)
 
 
 def test_mavproxy_sees_the_px4_mode_and_arms():

@@ -9,10 +9,10 @@ import os
 import struct
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
+from mavproxy_console import MAVPROXY, Console
 
 from flightctl.flight import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
@@ -268,31 +268,6 @@ def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
 
 # -- MAVProxy --------------------------------------------------------------------------------------------
 
-MAVPROXY = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
-
-
-class Console:
-    """MAVProxy's stdout, collected on a thread (as in test_mavproxy.py)."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.proc = proc
-        self.text = ""
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:  # type: ignore[union-attr]
-            self.text += line
-
-    def send(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")  # type: ignore[union-attr]
-        self.proc.stdin.flush()  # type: ignore[union-attr]
-
-    def wait_for(self, needle: str, timeout_s: float = 15.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while needle not in self.text:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"MAVProxy never printed {needle!r}; output:\n{self.text[-2000:]}")
-            time.sleep(0.05)
 
 
 @pytest.mark.skipif(not os.path.exists(MAVPROXY), reason="MAVProxy is not installed")
