@@ -16,7 +16,6 @@ import pytest
 import scipy.linalg
 
 from flightctl.controllers.base import euler_angles_and_rates, jerk_body_rates, thrust_vector_attitude
-from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.tvlqr import (
     DEFAULT_R_DIAG,
     TVLQR,
@@ -31,13 +30,9 @@ from flightctl.controllers.tvlqr import (
     sample_flat_outputs,
 )
 from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
-from flightctl.flight import DEFAULT_DURATION_S, fly, load_setup
-from flightctl.mixer import Mixer
-from flightctl.pipeline import ControlPipeline, MotorLagCompensator
-from flightctl.runner import simulate
+from flightctl.flight import fly, load_setup
 from flightctl.trajectories import Hover, make_trajectory
 from flightctl.types import Reference, VehicleState
-from sim_bridge.plant import Quadrotor
 from sim_bridge.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
 
 SETUP = load_setup()
@@ -404,36 +399,8 @@ def setup_for(tau_s: float):
 
 @functools.cache
 def fly_tvlqr(tau_s: float, name: str, profile: str = "constant"):
-    setup = setup_for(tau_s)
-    params = setup.params
-    traj = make_trajectory(name, profile)
-    ctrl = TVLQR(
-        setup.airframe,
-        traj,
-        params.lqr.q_diag,
-        params.lqr.r_diag,
-        rate_hz=100.0,
-        tilt_max_rad=params.tilt_max_rad,
-        max_position_error_m=params.lqr.max_position_error_m,
-    )
-    gains = params.integral  # as make_controller wraps every controller
-    wrapped = IntegralAction(ctrl, gains.ki, limit_m_s2=gains.limit_m_s2, engage_error_m=gains.engage_error_m)
-    dt = 1.0 / params.rates.attitude_hz
-    pipeline = ControlPipeline(
-        wrapped,
-        Mixer(setup.airframe),
-        MotorLagCompensator(setup.airframe, params.motor_lag_effective_time_constant_s, dt),
-    )
-    plant = Quadrotor(setup.airframe, dt_s=1.0 / params.rates.physics_hz, ground_z_m=None)
-    return simulate(
-        plant,
-        pipeline,
-        traj,
-        duration_s=DEFAULT_DURATION_S[name],
-        attitude_rate_hz=params.rates.attitude_hz,
-        controller_name="tvlqr",
-        trajectory_name=name,
-    )
+    """The registered controller, assembled by build_pipeline (integral, mixer, lag) as for users."""
+    return fly("tvlqr", name, setup=setup_for(tau_s), profile=profile)
 
 
 @functools.cache
