@@ -12,6 +12,16 @@ import time
 MAVPROXY = shutil.which("mavproxy.py") or os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
 
 
+def start_mavproxy(udp_port: int) -> Console:
+    """MAVProxy on the ground-station link (its logs go to the temp directory)."""
+    proc = subprocess.Popen(
+        [sys.executable, MAVPROXY, f"--master=udp:127.0.0.1:{udp_port}", "--no-state"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=os.environ.get("TMPDIR", "/tmp"),
+    )
+    return Console(proc)
+
+
 class Console:
     def __init__(self, proc: subprocess.Popen) -> None:
         self.proc = proc

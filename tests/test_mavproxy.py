@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 
 import pytest
-from mavproxy_console import MAVPROXY, Console
+from mavproxy_console import MAVPROXY, start_mavproxy
 
 from flightctl.launch import Ports, start_processes
 
@@ -22,12 +21,8 @@ pytestmark = pytest.mark.skipif(not os.path.exists(MAVPROXY), reason="MAVProxy i
 def test_mavproxy_sees_the_px4_mode_and_arms():
     ports = Ports.free()
     procs = start_processes(ports, lockstep=False, serve_args=("--no-lockstep",))
-    proxy = subprocess.Popen(
-        [sys.executable, MAVPROXY, f"--master=udp:127.0.0.1:{ports.gcs_remote}", "--no-state"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        cwd=os.environ.get("TMPDIR", "/tmp"),
-    )
-    console = Console(proxy)
+    console = start_mavproxy(ports.gcs_remote)
+    proxy = console.proc
     try:
         console.wait_for("Mode LOITER")  # PX4 AUTO_LOITER (hold) decoded from custom_mode
         console.send("long DO_SET_MODE 29 4 3")

@@ -8,11 +8,10 @@ import math
 import os
 import struct
 import subprocess
-import sys
 import time
 
 import pytest
-from mavproxy_console import MAVPROXY, Console
+from mavproxy_console import MAVPROXY, start_mavproxy
 
 from flightctl.flight import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
@@ -274,12 +273,8 @@ def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
 def test_mavproxy_param_show_and_set():
     ports = Ports.free()
     procs = start_processes(ports, lockstep=False, serve_args=("--no-lockstep",))
-    proxy = subprocess.Popen(
-        [sys.executable, MAVPROXY, f"--master=udp:127.0.0.1:{ports.gcs_remote}", "--no-state"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        cwd=os.environ.get("TMPDIR", "/tmp"),
-    )
-    console = Console(proxy)
+    console = start_mavproxy(ports.gcs_remote)
+    proxy = console.proc
     try:
         console.wait_for("Mode LOITER")
         console.wait_for(f"Received {len(PARAMETERS)} parameters", 30.0)  # after its FTP attempt
