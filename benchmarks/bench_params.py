@@ -2,9 +2,12 @@
 
 Run: python benchmarks/bench_params.py   (about 30 s; needs the test extras: MAVProxy)
 Starts the stack in real time, connects MAVProxy to the ground-station port and prints:
-the time from MAVProxy's start to "Received N parameters" (that includes its MAVLink FTP
-attempt, which the daemon does not serve, and its fallback to PARAM_REQUEST_LIST), and then,
-several times, the time of a `param fetch` once connected.
+the time from MAVProxy's start to "Received N parameters" (that includes waiting for a
+heartbeat, its MAVLink FTP attempt, which the daemon NAKs as an FTP server with no files, and
+its fallback to PARAM_REQUEST_LIST), and then, several times, the time of a `param fetch`
+once connected. Fetches are spaced 2.5 s apart: pymavlink's ``param_fetch_all`` silently
+drops a request made within 2 s of the previous one (MAVProxy then re-requests on its next
+1 s check), so back-to-back fetches would time that client-side throttle, not the list.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from flightctl.launch import Ports, start_processes  # noqa: E402
 from flightctl.service.parameters import PARAMETERS  # noqa: E402
 
 FETCHES = 5
+FETCH_SPACING_S = 2.5  # > pymavlink's 2 s param_fetch_all throttle
 
 
 def main() -> None:
@@ -45,7 +49,7 @@ def main() -> None:
         except Exception:  # noqa: BLE001
             console.proc.kill()
         procs.stop()
-    print(f"MAVProxy start to '{needle}': {first_s:.2f} s (includes its FTP attempt and fallback)")
+    print(f"MAVProxy start to '{needle}': {first_s:.2f} s (includes its heartbeat wait, FTP attempt and fallback)")
     for ftp, label in ((1, "MAVProxy tries MAVLink FTP first (its default)"), (0, "set param_ftp 0: PARAM_REQUEST_LIST")):
         f = fetches[ftp]
         print(f"'param fetch' of all {len(PARAMETERS)}, {label}: median {statistics.median(f):.3f} s, "
@@ -53,6 +57,7 @@ def main() -> None:
 
 
 def _fetch(console, needle: str) -> float:
+    time.sleep(FETCH_SPACING_S)
     seen = console.text.count(needle)
     start = time.monotonic()
     console.send("param fetch")

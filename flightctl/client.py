@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -23,6 +24,19 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def param_name(msg) -> str:
+    """PARAM_VALUE's name as text (pymavlink gives str or bytes depending on the dialect)."""
+    raw = msg.param_id
+    return (raw if isinstance(raw, str) else raw.decode("ascii", "replace")).split("\x00", 1)[0]
+
+
+def param_value(msg) -> float | int:
+    """PARAM_VALUE's value: INT32 decoded bytewise, as PX4 sends it."""
+    from flightctl.service.parameters import decode_value
+
+    return decode_value(msg.param_type, msg.param_value)
 
 
 class Client:
@@ -39,6 +53,7 @@ class Client:
         self.sim_ms = 0
         self.statustexts: list[str] = []
         self.acks: list[object] = []
+        self._unread: list = []  # parsed, not yet returned by poll()
 
     def close(self) -> None:
         self.sock.close()
@@ -46,7 +61,14 @@ class Client:
     # -- receiving --------------------------------------------------------------------------
 
     def poll(self) -> list:
-        """The messages of the next datagram (waiting up to 50 ms for one)."""
+        """The messages of the next datagram (waiting up to 50 ms for one).
+
+        Messages a :meth:`wait` left unread in its datagram come first: the daemon packs
+        bursts (a parameter list) several frames to a datagram.
+        """
+        if self._unread:
+            out, self._unread = self._unread, []
+            return out
         try:
             data, addr = self.sock.recvfrom(65536)
         except (TimeoutError, socket.timeout):
@@ -71,10 +93,21 @@ class Client:
     def wait(self, kind: str, timeout_s: float = 10.0, cond=lambda m: True):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for msg in self.poll():
+            msgs = self.poll()
+            for i, msg in enumerate(msgs):
                 if msg.get_type() == kind and cond(msg):
+                    self._unread = msgs[i + 1:]
                     return msg
         raise TimeoutError(f"no {kind} within {timeout_s} s")
+
+    def said(self, needle: str, timeout_s: float = 10.0) -> str:
+        """Wait for a STATUSTEXT containing ``needle`` (it may have come already, ahead of
+        what was waited for before) and consume it; its text."""
+        for i, text in enumerate(self.statustexts):
+            if needle in text:
+                return self.statustexts.pop(i)
+        self.wait("STATUSTEXT", timeout_s, lambda m: needle in m.text)
+        return self.said(needle, 0.0)
 
     # -- sending ----------------------------------------------------------------------------
 
@@ -90,6 +123,34 @@ class Client:
         p = list(params) + [NAN] * (7 - len(params))
         self.send(self.mav.command_long_encode(target[0], target[1], command, 0, *p))
         return self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == command)
+
+    # -- parameters -------------------------------------------------------------------------
+
+    def param_set(self, name: str, value, param_type: int | None = None, target=(1, 1)):
+        """PARAM_SET, resent as a ground station does until the PARAM_VALUE echo comes (the
+        echo carries the value in force: the old one if the set was refused). ``param_type``
+        defaults to the parameter's own; INT32 values travel bytewise, as PX4's do."""
+        from flightctl.service.parameters import MAV_PARAM_TYPE_INT32, TYPE_CODES, ParameterStore
+
+        if param_type is None:
+            param_type = TYPE_CODES[ParameterStore.spec(name).type]
+        raw = struct.unpack("<f", struct.pack("<i", int(value)))[0] if param_type == MAV_PARAM_TYPE_INT32 else float(value)
+        return self._ask(self.mav.param_set_encode(target[0], target[1], name.encode(), raw, param_type),
+                         lambda m: param_name(m) == name)
+
+    def param_read(self, name: str = "", index: int = -1):
+        """PARAM_REQUEST_READ by name (or by ``index`` if >= 0); the PARAM_VALUE answer."""
+        return self._ask(self.mav.param_request_read_encode(1, 1, name.encode(), index),
+                         lambda m: param_name(m) == name if index < 0 else m.param_index == index)
+
+    def _ask(self, msg, cond, attempts: int = 3):
+        for _ in range(attempts):  # UDP may drop a datagram on a loaded machine
+            self.send(msg)
+            try:
+                return self.wait("PARAM_VALUE", 2.0, cond)
+            except TimeoutError:
+                continue
+        raise TimeoutError(f"no PARAM_VALUE answered {msg.get_type()}")
 
     def position_ned(self, x: float, y: float, z: float, yaw: float = 0.0, target=(1, 1)) -> None:
         self.send(self.mav.set_position_target_local_ned_encode(

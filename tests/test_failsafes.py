@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from flightctl.client import NAN
+from flightctl.client import NAN, param_value
 from flightctl.launch import _wait_line, start_stack
 from flightctl.service.commander import (
     ACCEPTED,
@@ -27,7 +27,7 @@ from flightctl.service.commander import (
     Mode,
     ServiceParams,
 )
-from flightctl.service.parameters import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParameterStore
+from flightctl.service.parameters import ParameterStore
 from flightctl.types import Reference, VehicleState
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -334,32 +334,6 @@ def stack():
     s.stop()
 
 
-def _name(msg) -> str:
-    return msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-
-
-def set_param(client, name: str, value) -> None:
-    from flightctl.service.parameters import decode_value, encode_value
-
-    spec = ParameterStore.spec(name)
-    param_type = MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32
-    msg = client.mav.param_set_encode(1, 1, name.encode(), encode_value(spec, value), param_type)
-    for _ in range(3):  # resend as a ground station does, should the echo be lost
-        client.send(msg)
-        try:
-            echo = client.wait("PARAM_VALUE", 2.0, lambda m: _name(m) == name)
-        except TimeoutError:
-            continue
-        assert decode_value(echo.param_type, echo.param_value) == value
-        return
-    raise TimeoutError(f"no echo for {name}")
-
-
-def said(client, needle: str, timeout_s: float = 10.0) -> None:
-    if not any(needle in t for t in client.statustexts):
-        client.wait("STATUSTEXT", timeout_s, lambda m: needle in m.text)
-
-
 def gcs_beat(gcs) -> None:
     gcs.send(gcs.mav.heartbeat_encode(6, 8, 0, 0, 4))  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, as MAVProxy
 
@@ -395,8 +369,8 @@ def take_off(api, each=None) -> None:
 
 def test_e2e_ground_station_loss_lands_at_the_timeout_and_regain_is_announced(stack):
     api, gcs = stack.api, stack.gcs
-    set_param(api, "NAV_DLL_ACT", 3)  # land
-    set_param(api, "COM_DL_LOSS_T", 5)
+    assert param_value(api.param_set("NAV_DLL_ACT", 3)) == 3  # land
+    assert param_value(api.param_set("COM_DL_LOSS_T", 5)) == 5
     last_beat = [-1e9]
 
     def beat_every_second():
@@ -417,12 +391,12 @@ def test_e2e_ground_station_loss_lands_at_the_timeout_and_regain_is_announced(st
     hb, t_land, _ = fly_until(api, heartbeat(lambda m: m.custom_mode != OFFBOARD_MODE), setpoint)
     assert hb.custom_mode == LAND_MODE and hb.base_mode & 128
     assert 5.0 - EARLY_S <= (t_land - t_last_beat) / 1000.0 <= 5.0 + LATE_S
-    said(api, "ground station lost for 5 s: landing")
+    api.said("ground station lost for 5 s: landing")
     fly_until(api, heartbeat(lambda m: not m.base_mode & 128), setpoint)  # landed, auto-disarmed
     pos = api.local_position()
     assert abs(pos.z) < 0.03 and math.hypot(pos.x, pos.y) < 0.05
     gcs_beat(gcs)
-    said(api, "ground station link regained")
+    api.said("ground station link regained")
 
 
 def test_e2e_simulator_loss_disarms_and_a_restarted_simulator_flies_again(stack):
@@ -434,12 +408,12 @@ def test_e2e_simulator_loss_disarms_and_a_restarted_simulator_flies_again(stack)
     procs.sim.wait()
     api.wait("HEARTBEAT", 5.0, lambda m: m.get_srcSystem() == 1 and not m.base_mode & 128)
     assert time.monotonic() - killed < 1.0  # the disarm is sent at once, not with the next 1 Hz beat
-    said(api, "simulator link lost: motors off, disarmed")
+    api.said("simulator link lost: motors off, disarmed")
     env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
     procs.sim = subprocess.Popen(procs.sim.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                  env=env)
     _wait_line(procs.sim, procs.output["sim_bridge"], "listening", 20.0, False)
-    said(api, "simulator link regained")
+    api.said("simulator link regained")
     first = api.wait("LOCAL_POSITION_NED", 10.0)
     assert first.time_boot_ms > t_before_ms  # the vehicle clock carries on across the reconnect
     assert abs(first.z) < 0.05  # the new plant starts on the ground
@@ -453,12 +427,12 @@ def test_e2e_simulator_loss_disarms_and_a_restarted_simulator_flies_again(stack)
 def test_e2e_geofence_clamps_setpoints_holds_at_the_boundary_then_lands(stack):
     api = stack.api
     radius_m, ceiling_m, margin_m = 1.0, 1.5, 0.1
-    set_param(api, "GF_MAX_HOR_DIST", radius_m)
-    set_param(api, "GF_MAX_VER_DIST", ceiling_m)
-    set_param(api, "GF_LAND_T", 2.0)
+    assert param_value(api.param_set("GF_MAX_HOR_DIST", radius_m)) == radius_m
+    assert param_value(api.param_set("GF_MAX_VER_DIST", ceiling_m)) == ceiling_m
+    assert param_value(api.param_set("GF_LAND_T", 2.0)) == 2.0
     assert api.command(ARM, 1).result == 0
     assert api.command(TAKEOFF_CMD, *([NAN] * 6), 1.45).result == 2  # above the fence less its margin
-    said(api, "above the 1.5 m geofence")
+    api.said("above the 1.5 m geofence")
     take_off(api)
     home = api.wait("HOME_POSITION", 5.0)
 
@@ -473,7 +447,7 @@ def test_e2e_geofence_clamps_setpoints_holds_at_the_boundary_then_lands(stack):
     far()
     assert api.command(SET_MODE, 1, 6, 0).result == 0
     api.fly_for(4.0, far)
-    said(api, "setpoint beyond the geofence: clamped")
+    api.said("setpoint beyond the geofence: clamped")
     pos = api.local_position()
     assert distance(pos) == pytest.approx(radius_m - margin_m, abs=0.02)
     assert api.last["HEARTBEAT"].custom_mode == OFFBOARD_MODE
@@ -484,7 +458,7 @@ def test_e2e_geofence_clamps_setpoints_holds_at_the_boundary_then_lands(stack):
     # Telemetry is sent after each tick, so the last sample before the HOLD heartbeat is from
     # before the breach (inside), at most one 20 ms sample period earlier (0.5 m/s: 1 cm).
     assert ceiling_m - 0.015 <= height(climb[-1][1]) <= ceiling_m
-    said(api, "geofence 1.5 m height breached: holding")
+    api.said("geofence 1.5 m height breached: holding")
     t_breach = climb[-1][0]
     _, _, held = fly_until(api, lambda m: api.sim_ms >= t_breach + 1500)
     # Measured: it brakes 3 cm above the ceiling, is back inside within 0.4 s, and dips to 16 cm
@@ -497,7 +471,7 @@ def test_e2e_geofence_clamps_setpoints_holds_at_the_boundary_then_lands(stack):
     assert api.command(SET_MODE, 1, 6, 0).result == 0
     hb, t_hold, leg = fly_until(api, heartbeat(lambda m: m.custom_mode == HOLD_MODE), out)
     assert radius_m - 0.015 <= distance(leg[-1][1]) <= radius_m
-    said(api, "geofence 1 m radius breached: holding")
+    api.said("geofence 1 m radius breached: holding")
     hb, t_land, held = fly_until(api, heartbeat(lambda m: m.custom_mode != HOLD_MODE), out)
     assert hb.custom_mode == LAND_MODE
     assert 2.0 - EARLY_S <= (t_land - t_hold) / 1000.0 <= 2.0 + EARLY_S  # both on the client's clock
@@ -514,4 +488,4 @@ def test_e2e_no_takeoff_after_arming_disarms_at_ten_seconds(stack):
     t_armed = api.sim_ms
     hb, t_disarmed, _ = fly_until(api, heartbeat(lambda m: not m.base_mode & 128))
     assert 10.0 - EARLY_S <= (t_disarmed - t_armed) / 1000.0 <= 10.0 + LATE_S  # COM_DISARM_PRFLT default
-    said(api, "no takeoff 10 s after arming: disarmed")
+    api.said("no takeoff 10 s after arming: disarmed")

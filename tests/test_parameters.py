@@ -13,6 +13,7 @@ import time
 import pytest
 from mavproxy_console import MAVPROXY, start_mavproxy
 
+from flightctl.client import param_name, param_value
 from flightctl.flight import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
 from flightctl.service.commander import ServiceParams
@@ -130,44 +131,6 @@ def stack():
     s.stop()
 
 
-def _name(msg) -> str:
-    return msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-
-
-def _value(msg):
-    return decode_value(msg.param_type, msg.param_value)
-
-
-def param_set(client, name: str, value, param_type: int = MAV_PARAM_TYPE_REAL32, target=(1, 1)):
-    raw = struct.unpack("<f", struct.pack("<i", value))[0] if param_type == MAV_PARAM_TYPE_INT32 else float(value)
-    return _ask(client, client.mav.param_set_encode(target[0], target[1], name.encode(), raw, param_type),
-                lambda m: _name(m) == name)
-
-
-def _ask(client, msg, cond):
-    """Send ``msg`` and wait for the PARAM_VALUE ``cond`` accepts, resending as a ground station
-    does (a client that has not read its socket for a while may have a full receive buffer,
-    and the kernel drops what comes next)."""
-    for _ in range(3):
-        client.send(msg)
-        try:
-            return client.wait("PARAM_VALUE", 2.0, cond)
-        except TimeoutError:
-            continue
-    raise TimeoutError(f"no PARAM_VALUE for {msg}")
-
-
-def said(client, needle: str) -> None:
-    """A STATUSTEXT containing ``needle`` has come (it may precede the PARAM_VALUE waited for)."""
-    if not any(needle in t for t in client.statustexts):
-        client.wait("STATUSTEXT", 5.0, lambda m: needle in m.text)
-    client.statustexts.clear()
-
-
-def param_read(client, name: str = "", index: int = -1):
-    return _ask(client, client.mav.param_request_read_encode(1, 1, name.encode(), index),
-                lambda m: _name(m) == name if index < 0 else m.param_index == index)
-
 
 def test_list_returns_every_parameter_once(stack):
     gcs = stack.gcs
@@ -177,43 +140,57 @@ def test_list_returns_every_parameter_once(stack):
     seen[first.param_index] = first
     while len(seen) < first.param_count:
         msg = gcs.wait("PARAM_VALUE", 2.0)
-        assert msg.param_index not in seen, f"{_name(msg)} twice"
+        assert msg.param_index not in seen, f"{param_name(msg)} twice"
         seen[msg.param_index] = msg
     assert first.param_count == len(PARAMETERS)
     assert sorted(seen) == list(range(len(PARAMETERS)))
     for i, spec in enumerate(PARAMETERS):
         msg = seen[i]
-        assert _name(msg) == spec.name16 and msg.param_count == len(PARAMETERS)
+        assert param_name(msg) == spec.name16 and msg.param_count == len(PARAMETERS)
         assert msg.param_type == (MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32)
-    assert _value(seen[ParameterStore.index_of("RATE_ATT_HZ")]) == 500
-    assert _value(seen[ParameterStore.index_of("PD_POS_KP_X")]) == pytest.approx(17.0)
+    assert param_value(seen[ParameterStore.index_of("RATE_ATT_HZ")]) == 500
+    assert param_value(seen[ParameterStore.index_of("PD_POS_KP_X")]) == pytest.approx(17.0)
+
+
+def test_mavlink_ftp_is_refused_at_once_so_the_ground_station_falls_back(stack):
+    gcs = stack.gcs
+    path = b"@PARAM/param.pck?withdefaults=1"  # what MAVProxy asks for before PARAM_REQUEST_LIST
+    payload = (struct.pack("<HBBBBBBI", 9, 0, 4, len(path), 0, 0, 0, 0) + path).ljust(251, b"\x00")
+    gcs.send(gcs.mav.file_transfer_protocol_encode(0, 1, 1, payload))
+    answer = gcs.wait("FILE_TRANSFER_PROTOCOL", 5.0)
+    seq, _session, opcode, size, req_opcode = struct.unpack_from("<HBBBB", bytes(answer.payload))
+    assert (answer.target_system, answer.target_component) == (255, 230)  # back to the asker
+    assert (seq, opcode, size, req_opcode, answer.payload[12]) == (10, 129, 1, 4, 10)  # NAK FileNotFound
+    gcs.send(gcs.mav.file_transfer_protocol_encode(0, 7, 1, payload))  # for another system: ignored
+    with pytest.raises(TimeoutError):
+        gcs.wait("FILE_TRANSFER_PROTOCOL", 0.5)
 
 
 def test_read_by_name_and_index_and_refusals(stack):
     gcs = stack.gcs
-    by_name = param_read(gcs, "COM_OF_LOSS_T")
-    assert by_name.param_index == ParameterStore.index_of("COM_OF_LOSS_T") and _value(by_name) == pytest.approx(1.0)
-    by_index = param_read(gcs, index=ParameterStore.index_of("RATE_POS_HZ"))
-    assert _name(by_index) == "RATE_POS_HZ" and _value(by_index) == 100
+    by_name = gcs.param_read("COM_OF_LOSS_T")
+    assert by_name.param_index == ParameterStore.index_of("COM_OF_LOSS_T") and param_value(by_name) == pytest.approx(1.0)
+    by_index = gcs.param_read(index=ParameterStore.index_of("RATE_POS_HZ"))
+    assert param_name(by_index) == "RATE_POS_HZ" and param_value(by_index) == 100
     # unknown name: a STATUSTEXT, no PARAM_VALUE
     gcs.send(gcs.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1))
-    said(gcs, "unknown parameter NO_SUCH_PARAM")
+    gcs.said("unknown parameter NO_SUCH_PARAM")
     # set round trip, then refusals that keep the value and say why
-    echo = param_set(gcs, "GF_MAX_HOR_DIST", 25.0)
-    assert _value(echo) == 25.0 and echo.param_index == ParameterStore.index_of("GF_MAX_HOR_DIST")
-    assert _value(param_read(gcs, "GF_MAX_HOR_DIST")) == 25.0
-    echo = param_set(gcs, "GF_MAX_HOR_DIST", -5.0)
-    assert _value(echo) == 25.0
-    said(gcs, "outside")
-    echo = param_set(gcs, "GF_MAX_HOR_DIST", 30, MAV_PARAM_TYPE_INT32)  # wrong type
-    assert _value(echo) == 25.0 and echo.param_type == MAV_PARAM_TYPE_REAL32
-    said(gcs, "wrong type")
-    echo = param_set(gcs, "RATE_ATT_HZ", 300, MAV_PARAM_TYPE_INT32)
-    assert _value(echo) == 500
-    said(gcs, "divide")
+    echo = gcs.param_set("GF_MAX_HOR_DIST", 25.0)
+    assert param_value(echo) == 25.0 and echo.param_index == ParameterStore.index_of("GF_MAX_HOR_DIST")
+    assert param_value(gcs.param_read("GF_MAX_HOR_DIST")) == 25.0
+    echo = gcs.param_set("GF_MAX_HOR_DIST", -5.0)
+    assert param_value(echo) == 25.0
+    gcs.said("outside")
+    echo = gcs.param_set("GF_MAX_HOR_DIST", 30, MAV_PARAM_TYPE_INT32)  # wrong type
+    assert param_value(echo) == 25.0 and echo.param_type == MAV_PARAM_TYPE_REAL32
+    gcs.said("wrong type")
+    echo = gcs.param_set("RATE_ATT_HZ", 300, MAV_PARAM_TYPE_INT32)
+    assert param_value(echo) == 500
+    gcs.said("divide")
     # a set for another system is ignored
     gcs.send(gcs.mav.param_set_encode(42, 1, b"GF_MAX_HOR_DIST", 99.0, MAV_PARAM_TYPE_REAL32))
-    assert _value(param_read(gcs, "GF_MAX_HOR_DIST")) == 25.0
+    assert param_value(gcs.param_read("GF_MAX_HOR_DIST")) == 25.0
 
 
 def _wait_armed(client, armed: bool):
@@ -239,13 +216,13 @@ def _step_time(api, east_m: float, timeout_sim_s: float = 12.0) -> float:
 
 def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
     api, gcs = stack.api, stack.gcs
-    assert _value(param_set(gcs, "MIS_TAKEOFF_ALT", 1.5)) == 1.5
+    assert param_value(gcs.param_set("MIS_TAKEOFF_ALT", 1.5)) == 1.5
     assert api.command(ARM, 1).result == 0
     _wait_armed(api, True)
     # CTRL_SEL is read-only while armed: refused, value kept, STATUSTEXT says why
-    echo = param_set(gcs, "CTRL_SEL", 2, MAV_PARAM_TYPE_INT32)
-    assert _value(echo) == 0
-    said(gcs, "read-only while armed")
+    echo = gcs.param_set("CTRL_SEL", 2, MAV_PARAM_TYPE_INT32)
+    assert param_value(echo) == 0
+    gcs.said("read-only while armed")
     assert api.command(TAKEOFF_CMD).result == 0  # NaN altitude: MIS_TAKEOFF_ALT
     api.wait("LOCAL_POSITION_NED", 30.0, lambda m: abs(m.z + 1.5) < 0.02 and abs(m.vz) < 0.05)
     api.fly_for(1.0)
@@ -257,7 +234,7 @@ def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
     stiff = _step_time(api, 1.0)
     api.fly_for(2.0, lambda: api.position_ned(0.0, 1.0, -1.0))
     # softer gain, set in flight (swapped in between ticks): the step back is slower
-    assert _value(param_set(gcs, "PD_POS_KP_X", 4.0)) == 4.0
+    assert param_value(gcs.param_set("PD_POS_KP_X", 4.0)) == 4.0
     soft = _step_time(api, 0.0)
     assert math.isfinite(stiff) and stiff < 4.0
     assert soft >= 1.5 * stiff, (stiff, soft)
@@ -277,7 +254,11 @@ def test_mavproxy_param_show_and_set():
     proxy = console.proc
     try:
         console.wait_for("Mode LOITER")
-        console.wait_for(f"Received {len(PARAMETERS)} parameters", 30.0)  # after its FTP attempt
+        seen_vehicle = time.monotonic()
+        console.wait_for(f"Received {len(PARAMETERS)} parameters", 30.0)
+        # MAVProxy tries MAVLink FTP first; the daemon's NAK makes it fall back on its next 1 s
+        # check (measured 1-2 s here), where an unanswered FTP attempt cost it about 11 s.
+        assert time.monotonic() - seen_vehicle < 5.0
         console.send("param show MIS_TAKEOFF_ALT")
         console.wait_for("MIS_TAKEOFF_ALT  1.0")
         console.send("param show CTRL_SEL")
@@ -348,8 +329,8 @@ def test_attitude_rate_change_retimes_the_lockstep_loop(tmp_path):
     try:
         s.gcs.wait("HEARTBEAT", 10.0)
         s.api.fly_for(2.0)
-        echo = param_set(s.gcs, "RATE_ATT_HZ", 100, MAV_PARAM_TYPE_INT32)
-        assert _value(echo) == 100
+        echo = s.gcs.param_set("RATE_ATT_HZ", 100, MAV_PARAM_TYPE_INT32)
+        assert param_value(echo) == 100
         s.api.fly_for(1.0)
     finally:
         s.stop()

@@ -14,18 +14,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from flightctl.client import param_name, param_value
 from flightctl.flight import load_setup
 from flightctl.launch import start_stack
 from flightctl.params import DEFAULT_GAINS_PATH, load_flight_params
 from flightctl.service.commander import ServiceParams
 from flightctl.service.param_yaml import daemon_settings, daemon_settings_from_file, float32_decimal, saved_text
 from flightctl.service.parameters import (
-    MAV_PARAM_TYPE_INT32,
-    MAV_PARAM_TYPE_REAL32,
     PARAMETERS,
     ParameterStore,
     decode_value,
-    encode_value,
 )
 from sim_bridge.paramfile import ParamError
 
@@ -92,25 +90,6 @@ def test_a_set_missing_a_parameter_is_refused():
 # -- the command against the real daemon ------------------------------------------------------------------
 
 
-def _name(msg) -> str:
-    return msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-
-
-def param_set(client, name: str, value) -> None:
-    spec = ParameterStore.spec(name)
-    param_type = MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32
-    msg = client.mav.param_set_encode(1, 1, name.encode(), encode_value(spec, value), param_type)
-    for _ in range(3):
-        client.send(msg)
-        try:
-            echo = client.wait("PARAM_VALUE", 2.0, lambda m: _name(m) == name)
-        except TimeoutError:
-            continue
-        assert decode_value(echo.param_type, echo.param_value) == value
-        return
-    raise TimeoutError(name)
-
-
 def param_list(client) -> dict[str, float | int]:
     """The whole list as the vehicle sends it (values as on the wire)."""
     for _ in range(3):
@@ -119,7 +98,7 @@ def param_list(client) -> dict[str, float | int]:
         try:
             while True:
                 msg = client.wait("PARAM_VALUE", 2.0)
-                seen[msg.param_index] = (_name(msg), decode_value(msg.param_type, msg.param_value))
+                seen[msg.param_index] = (param_name(msg), decode_value(msg.param_type, msg.param_value))
                 if len(seen) == msg.param_count:
                     return dict(seen.values())
         except TimeoutError:
@@ -136,10 +115,10 @@ def test_save_over_mavlink_then_a_daemon_on_the_file_has_the_same_parameters(tmp
     path = tmp_path / "tuned.yaml"
     s = start_stack()
     try:
-        param_set(s.api, "PD_POS_KP_X", 4.0)  # a softer gain, set over MAVLink
-        param_set(s.api, "MIS_TAKEOFF_ALT", 1.5)
-        param_set(s.api, "GF_MAX_HOR_DIST", 3.0)
-        param_set(s.api, "NAV_DLL_ACT", 1)
+        assert param_value(s.api.param_set("PD_POS_KP_X", 4.0)) == 4.0  # a softer gain, set over MAVLink
+        assert param_value(s.api.param_set("MIS_TAKEOFF_ALT", 1.5)) == 1.5
+        assert param_value(s.api.param_set("GF_MAX_HOR_DIST", 3.0)) == 3.0
+        assert param_value(s.api.param_set("NAV_DLL_ACT", 1)) == 1
         before = param_list(s.api)
         s.gcs.close()  # the saver listens on the ground-station port, as MAVProxy would
         url = f"udpin:127.0.0.1:{s.processes.ports.gcs_remote}"

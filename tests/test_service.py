@@ -214,14 +214,13 @@ def test_the_advanced_controllers_fly_offboard_setpoints_through_mavlink(control
 
 def test_ctrl_sel_switches_to_mpc_off_the_tick_and_it_flies():
     from flightctl.service.parameters import CONTROLLER_CHOICES
-    from test_parameters import param_set, said
 
     s = start_stack()
     try:
         gcs, api = s.gcs, s.api
-        echo = param_set(gcs, "CTRL_SEL", CONTROLLER_CHOICES.index("mpc"), 6)  # INT32
+        echo = gcs.param_set("CTRL_SEL", CONTROLLER_CHOICES.index("mpc"), 6)  # INT32
         assert echo.param_value != 0.0
-        said(gcs, "mpc ready")  # designed in the executor, swapped in whole
+        gcs.said("mpc ready")  # designed in the executor, swapped in whole
         take_off(api, 1.0)
         api.position_ned(0.0, 0.5, -1.0)
         assert api.command(SET_MODE, 1, 6, 0).result == 0

@@ -29,7 +29,7 @@ from flightctl.flight import Setup, build_pipeline  # noqa: E402
 from flightctl.log.records import Tick  # noqa: E402
 from flightctl.log.process import FlightLog  # noqa: E402
 from flightctl.log.writer import log_file_name  # noqa: E402
-from flightctl.service import edge  # noqa: E402
+from flightctl.service import edge, ftp  # noqa: E402
 from flightctl.service.commander import (  # noqa: E402
     ACCEPTED,
     DENIED,
@@ -75,6 +75,7 @@ DEFAULT_STREAMS = {
 }
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
+DATAGRAM_BYTES = 1200  # frames packed per UDP datagram in a burst: below any path MTU (MAVProxy batches FTP to 1200)
 
 
 @dataclass
@@ -130,11 +131,31 @@ class Link(asyncio.DatagramProtocol):
 
     def send(self, msg) -> None:
         if self.transport is not None:
+            self._send_bytes(msg.pack(self.mav))
+
+    def send_many(self, msgs) -> None:
+        """Send a burst of messages packed several frames to a datagram (as PX4's UDP link does).
+
+        A ground station reads one datagram per turn of its loop (MAVProxy's turn is ~13 ms),
+        so a parameter list sent a frame per datagram takes about a second to be read.
+        """
+        if self.transport is None:
+            return
+        batch = b""
+        for msg in msgs:
             data = msg.pack(self.mav)
-            self.transport.sendto(data, self.remote)
-            log = self.daemon.log
-            if log is not None:
-                log.datagram(self.daemon.log_time_ns(), "out", self.name, f"{self.remote[0]}:{self.remote[1]}", data)
+            if batch and len(batch) + len(data) > DATAGRAM_BYTES:
+                self._send_bytes(batch)
+                batch = b""
+            batch += data
+        if batch:
+            self._send_bytes(batch)
+
+    def _send_bytes(self, data: bytes) -> None:
+        self.transport.sendto(data, self.remote)
+        log = self.daemon.log
+        if log is not None:
+            log.datagram(self.daemon.log_time_ns(), "out", self.name, f"{self.remote[0]}:{self.remote[1]}", data)
 
 
 class Daemon:
@@ -367,6 +388,10 @@ class Daemon:
         elif mid == 4:  # PING
             if msg.target_system == 0:
                 link.send(link.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+        elif mid == 110:  # FILE_TRANSFER_PROTOCOL: no files here, so ground stations fall back at once
+            answer = ftp.reply(bytes(msg.payload)) if self._for_us(msg) else None
+            if answer is not None:
+                link.send(link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(), answer))
 
     def on_command(self, link: Link, msg, command: int, params: tuple[float, ...]) -> None:
         if command == CMD_SET_MESSAGE_INTERVAL:

@@ -342,8 +342,7 @@ class ParameterService:
         if not self.daemon._for_us(msg):
             return True
         if mid == PARAM_REQUEST_LIST:
-            for index in range(len(PARAMETERS)):
-                self.send_value(link, index)
+            link.send_many(self.value_message(link, index) for index in range(len(PARAMETERS)))
         elif mid == PARAM_REQUEST_READ:
             if msg.param_index >= 0:
                 if msg.param_index < len(PARAMETERS):
@@ -362,11 +361,14 @@ class ParameterService:
         return True
 
     def send_value(self, link, index: int) -> None:
+        link.send(self.value_message(link, index))
+
+    def value_message(self, link, index: int):
         spec = PARAMETERS[index]
-        link.send(link.mav.param_value_encode(
+        return link.mav.param_value_encode(
             spec.name16.encode("ascii"), encode_value(spec, self.store.values[index]),
             TYPE_CODES[spec.type], len(PARAMETERS), index,
-        ))
+        )
 
     def on_set(self, link, name: str, raw: float, param_type: int) -> None:
         index = self.store.index_of(name)
