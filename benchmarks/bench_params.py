@@ -35,6 +35,8 @@ def main() -> None:
     console = start_mavproxy(ports.gcs_remote)
     needle = f"Received {len(PARAMETERS)} parameters"
     try:
+        console.wait_for("Mode LOITER", 60.0)  # MAVProxy has seen the vehicle's heartbeat
+        seen_s = time.monotonic() - t0
         console.wait_for(needle, 60.0)
         first_s = time.monotonic() - t0
         fetches = [[], []]
@@ -49,7 +51,8 @@ def main() -> None:
         except Exception:  # noqa: BLE001
             console.proc.kill()
         procs.stop()
-    print(f"MAVProxy start to '{needle}': {first_s:.2f} s (includes its heartbeat wait, FTP attempt and fallback)")
+    print(f"MAVProxy start to '{needle}': {first_s:.2f} s; from seeing the vehicle: {first_s - seen_s:.2f} s "
+          "(its FTP attempt, the NAK, and its fallback on its next 1 s check)")
     for ftp, label in ((1, "MAVProxy tries MAVLink FTP first (its default)"), (0, "set param_ftp 0: PARAM_REQUEST_LIST")):
         f = fetches[ftp]
         print(f"'param fetch' of all {len(PARAMETERS)}, {label}: median {statistics.median(f):.3f} s, "
