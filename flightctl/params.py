@@ -187,6 +187,7 @@ def _mpc_settings(mp: Section, attitude_hz: float) -> MPCSettings:
         rho=mp.number("rho", gt=0.0),
         eps_abs=mp.number("eps_abs", gt=0.0),
         eps_rel=mp.number("eps_rel", ge=0.0),
+        unconstrained_shortcut=mp.boolean("unconstrained_shortcut"),
     )
     mp.finish()
     return settings

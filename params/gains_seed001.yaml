@@ -81,3 +81,4 @@ mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2
   rho: 1.0                          # OSQP's initial ADMM step: OSQP's 0.1 took 200 iterations on re-entry, 0.3 70, 1 35, 3 35, 10 230
   eps_abs: 1.0e-4                   # OSQP tolerances (Stellato et al. 2020; OSQP's default is 1e-3)
   eps_rel: 1.0e-4
+  unconstrained_shortcut: true      # the bound-free optimum (Riccati, exact) is the QP's when it keeps every rotor bound: OSQP solves only the replans where it does not (flightctl.controllers.mpc)

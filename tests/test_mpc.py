@@ -198,12 +198,13 @@ class EveryThirdSolveFails(osqp.OSQP):
 
 
 def test_a_failing_solver_hands_its_ticks_to_the_lqr_and_is_counted(monkeypatch):
-    """4 s of the slow-motor circle, every third of the 200 solves failing: 66 failures,
-    each giving its 10 ticks (one 20 ms period at 500 Hz) to the hover LQR; the flight goes
-    on, between the two controllers it mixes (measured RMSE over these 4 s: 17.7 mm, against
-    15.6 mm without failures and 19.9 mm for the LQR alone)."""
+    """4 s of the slow-motor circle, every replan by OSQP (no bound-free shortcut) and every
+    third of the 200 failing: 66 failures, each giving its 10 ticks (one 20 ms period at
+    500 Hz) to the hover LQR; the flight goes on, between the two controllers it mixes
+    (measured RMSE over these 4 s: 17.7 mm, against 15.6 mm without failures and 19.9 mm
+    for the LQR alone)."""
     monkeypatch.setattr(osqp, "OSQP", EveryThirdSolveFails)
-    result = fly("mpc", "circle", setup=setup_for(0.072), duration_s=4.0)
+    result = fly("mpc", "circle", setup=setup_for(0.072, "mpc.unconstrained_shortcut=false"), duration_s=4.0)
     m = result.metrics()
     assert m["exit_status"] == "complete"
     assert m["mpc_solves"] == 200
@@ -212,6 +213,74 @@ def test_a_failing_solver_hands_its_ticks_to_the_lqr_and_is_counted(monkeypatch)
     assert m["mpc_fallback_ticks"] == 660
     assert m["rmse_m"] < 1.25 * 17.7e-3
     assert not result.saturated.any()  # the fallback's commands are brought into the rotor box too
+
+
+class AlwaysFails(osqp.OSQP):
+    """OSQP that never solves (reports 'maximum iterations reached' every time)."""
+
+    def solve(self, *args, **kwargs):
+        result = super().solve(*args, **kwargs)
+        info = SimpleNamespace(**vars(result.info))
+        info.status_val = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        info.status = "maximum iterations reached"
+        return SimpleNamespace(x=result.x, y=result.y, info=info)
+
+
+def test_with_the_shortcut_the_replans_that_need_osqp_still_fall_back_when_it_fails(monkeypatch):
+    """The shipped configuration: a replan whose bound-free optimum keeps the rotor bounds
+    needs no OSQP; one that breaks a bound does. With OSQP failing every time, those (the
+    circle's start with the slow motor: measured 4 of 200, the LQR's ticks in between make
+    the later ones bound-free) fail, are counted and give their ticks to the LQR; the rest
+    fly (measured RMSE 15.7 mm over 4 s, as without failures: the LQR's 4 periods cost
+    nothing measurable)."""
+    monkeypatch.setattr(osqp, "OSQP", AlwaysFails)
+    result = fly("mpc", "circle", setup=setup_for(0.072), duration_s=4.0)
+    m = result.metrics()
+    assert m["exit_status"] == "complete"
+    assert m["mpc_solves"] == 200
+    assert m["mpc_failure_reasons"] == {"maximum iterations reached": 4}
+    assert m["mpc_unconstrained_solves"] == 196
+    assert m["mpc_fallback_ticks"] == 40
+    assert m["rmse_m"] < 1.25 * 15.7e-3
+    assert not result.saturated.any()
+
+
+def test_the_bound_free_shortcut_is_the_qp_optimum_where_it_applies():
+    """Where no bound is active the Riccati optimum is the QP's: OSQP's first input agrees
+    with it to OSQP's tolerance (eps 1e-4: measured within 2e-6 N), from a perturbed state
+    in the middle of the circle."""
+    setup = setup_for(0.072)
+    ctrl = make_controller("mpc", setup.airframe, setup.params, make_trajectory("circle")).inner
+    sched, n, j = ctrl.schedule, ctrl.horizon, 150
+    rng = np.random.default_rng(1)
+    e0 = list(rng.normal(size=ctrl.nx) * np.r_[[0.01] * 3, [0.02] * 3, [0.05] * 3, [0.1] * 3, [0.002] * 4])
+    da = np.array((0.05, -0.02, 0.1))
+    dyn = sched["defect"][j : j + n] - sched["g"][j : j + n] @ da
+    f0 = sched["f0"][j : j + n]
+    (w0, e1), warm = ctrl._unconstrained_plan(j, e0, da, dyn, f0)
+    assert warm is None
+    result = ctrl._osqp_solve(("schedule", j), e0, dyn, f0, sched["values"][j : j + n])
+    assert result.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+    nx, nu = ctrl.nx, ctrl.nu
+    assert np.max(np.abs(w0)) > 1e-3  # the perturbation moves the rotors
+    assert result.x[nx : nx + nu] == pytest.approx(w0, abs=2e-5)
+    # The predicted error a step on, to OSQP's relative tolerance (measured 5e-5 on 0.5 rad/s rates).
+    assert result.x[nx + nu : 2 * nx + nu] == pytest.approx(e1, rel=1e-3, abs=1e-5)
+
+
+@pytest.mark.parametrize("trajectory,profile", [("circle", "constant"), ("diamond", "constant")])
+def test_the_shortcut_flies_as_osqp_alone_does(trajectory, profile):
+    """Side by side with every replan by OSQP (slow motor): the same flight to OSQP's
+    tolerance (RMSE within 0.1 %, measured 0.005 %; commands within 0.4 mN), with OSQP
+    called only where a bound is active: measured 12 of the circle's 600 replans (its start)
+    and none of the diamond's 500."""
+    a = flight("mpc", 0.072, trajectory, profile)
+    b = fly("mpc", trajectory, setup=setup_for(0.072, "mpc.unconstrained_shortcut=false"), profile=profile)
+    assert a.metrics()["rmse_m"] == pytest.approx(b.metrics()["rmse_m"], rel=1e-3)
+    assert np.max(np.abs(a.thrust_n - b.thrust_n)) < 1e-3
+    qp = a.metrics()["mpc_solves"] - a.metrics()["mpc_unconstrained_solves"]
+    assert qp == (12 if trajectory == "circle" else 0)
+    assert b.metrics()["mpc_unconstrained_solves"] == 0
 
 
 def test_an_impossible_time_budget_makes_every_replan_late_and_the_lqr_flies():
@@ -290,6 +359,7 @@ def gains_with(**mpc_changes):
         ({"solve_time_budget_s": 0.0}, "mpc.solve_time_budget_s", "> 0"),
         ({"model_motor_lag": "yes"}, "mpc.model_motor_lag", "true or false"),
         ({"rho": -1.0}, "mpc.rho", "> 0"),
+        ({"unconstrained_shortcut": "yes"}, "mpc.unconstrained_shortcut", "true or false"),
         ({"weights": [1.0]}, "mpc.weights", "unknown key"),
     ],
 )

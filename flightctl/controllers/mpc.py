@@ -55,6 +55,17 @@ box is brought back by the mixer's saturation priority (:meth:`Mixer.rotor_thrus
 and counted. Measured (README "MPC"): the feedback lowers the RMSE by 1-9 % against
 holding the first input, most under a gust or a heavier vehicle.
 
+**The bound-free shortcut** (``unconstrained_shortcut``). Most replans have no bound
+active, and then the QP's optimum is that of the same problem without its bounds (the QP is
+convex; the bound-free optimum with zero multipliers meets its KKT conditions). That optimum
+is affine in the measured error and the integral's acceleration offset, with maps from the
+Riccati recursion that depend on the knots only: they are precomputed for every window of
+the schedule at start-up (batched over the windows), so such a replan is one matrix-vector
+product and a check of every knot's bounds, and is exact (OSQP stops at its tolerance). A
+replan that breaks a bound goes to OSQP, primal warm-started from the bound-free optimum.
+Measured (``benchmarks/bench_mpc.py``): 12 of the slow-motor circle's 600 replans need OSQP
+(its start), none of the diamond's.
+
 **Failures, never silent.** A replan that OSQP does not report ``solved`` (max_iter,
 inaccurate, infeasible), whose first input is non-finite or outside the box by more than
 ``BOUND_TOLERANCE_N``, or that used more than ``solve_time_budget_s`` of *thread CPU time*
@@ -139,6 +150,7 @@ class MPCSettings:
     rho: float  # OSQP's initial ADMM step (it adapts from there)
     eps_abs: float  # OSQP tolerances
     eps_rel: float
+    unconstrained_shortcut: bool = True  # the bound-free optimum by Riccati first, OSQP only if it breaks a bound
 
 
 @dataclass
@@ -154,8 +166,9 @@ class MPCStats:
     non_finite_state_ticks: int = 0  # ticks flown by the hover LQR because the state was not finite
     feedback_clipped_ticks: int = 0  # between-solve ticks brought back into the rotor box
     projected_solves: int = 0  # first inputs outside the box by less than BOUND_TOLERANCE_N, projected
-    iterations: list[int] = field(default_factory=list)  # OSQP iterations of every solve
-    solve_times_s: list[float] = field(default_factory=list)  # OSQP run time (update + solve)
+    unconstrained_solves: int = 0  # replans whose bound-free optimum kept every bound (no OSQP call)
+    iterations: list[int] = field(default_factory=list)  # OSQP iterations of every OSQP solve
+    solve_times_s: list[float] = field(default_factory=list)  # the solve, wall clock (shortcut and/or OSQP)
     replan_times_s: list[float] = field(default_factory=list)  # the whole replan, wall clock
     replan_cpu_s: list[float] = field(default_factory=list)  # the whole replan, thread CPU time (the budget's)
 
@@ -395,12 +408,20 @@ class MPC:
         jumps = np.linalg.norm(defect[:, :3], axis=1)
         window = np.convolve(jumps, np.ones(self.horizon), mode="full")[self.horizon - 1 :]  # sum over [j, j+N)
         jump_ahead = tuple(bool(v) for v in window > self.settings.envelope_position_m)
+        bound_free = None
+        if self.settings.unconstrained_shortcut:
+            cols = np.concatenate((defect[:, :, None], -g[:-1]), axis=2)  # c_k = defect_k - G_k da
+            we, wc = self._bound_free_maps(ad[:-1], bd[:-1], cols)
+            bound_free = {"we": we, "wc": wc}
         return {
+            "bound_free": bound_free,  # the bound-free optimum per window (unconstrained_shortcut)
             "t": t,
             "x0": x0,
             "f0": f0,
             "accel": ref.accel,
             "values": self._knot_values(ad, bd),
+            "ad": ad,  # (n_knots, nx, nx), for the bound-free Riccati solve
+            "bd": bd,  # (n_knots, nx, 4)
             "defect": defect,  # (n_knots - 1, nx)
             "g": g,
             "n": n_knots,
@@ -422,6 +443,7 @@ class MPC:
         self._inside = True
         self._held_key: tuple | None = None
         self._held_values: np.ndarray | None = None
+        self._held_bound_free: tuple | None = None
         hover_w = self.airframe.hover_rotor_speed_rad_s
         self._w_hat = [hover_w] * 4  # estimated rotor speeds at _t_prev (the plant starts at hover)
         self._w_cmd = [hover_w] * 4  # the speed command held since _t_prev
@@ -460,6 +482,7 @@ class MPC:
             "mpc_held_solves": st.held_solves,
             "mpc_feedback_clipped_ticks": st.feedback_clipped_ticks,
             "mpc_projected_solves": st.projected_solves,
+            "mpc_unconstrained_solves": st.unconstrained_solves,
             "mpc_iterations_mean": float(np.mean(st.iterations)) if st.iterations else math.nan,
             "mpc_iterations_max": max(st.iterations, default=0),
             "mpc_solve_ms_p50": _percentile_ms(st.solve_times_s, 50),
@@ -467,6 +490,7 @@ class MPC:
             "mpc_solve_ms_max": _percentile_ms(st.solve_times_s, 100),
             "mpc_replan_ms_p50": _percentile_ms(st.replan_times_s, 50),
             "mpc_replan_ms_p99": _percentile_ms(st.replan_times_s, 99),
+            "mpc_replan_cpu_ms_p50": _percentile_ms(st.replan_cpu_s, 50),
             "mpc_replan_cpu_ms_p99": _percentile_ms(st.replan_cpu_s, 99),
         }
 
@@ -652,39 +676,34 @@ class MPC:
         e = [z[i] - z_ref0[i] for i in range(nx)]
         for i in _ANGLES:
             e[i] = wrap_pi(e[i])
-        l, u = self._l, self._u
-        n_eq = self._n_eq
-        l[:nx] = e
-        u[:nx] = e
-        l[nx:n_eq] = dyn.ravel()
-        u[nx:n_eq] = l[nx:n_eq]
         f0_flat = f0.ravel()
-        box = np.concatenate((f0, f0 @ self._base_matrix.T), axis=1).ravel()  # (f0, b0) per knot
-        l[n_eq:] = self._f_lo - box
-        u[n_eq:] = self._f_hi - box
-        solver = self._solver
-        if key != self._last_ax_key:
-            flat = np.concatenate((values.ravel(), self._constants))
-            solver.update(Ax=flat[self._perm], l=l, u=u)
-            self._last_ax_key = key
+        solve_start = clock()
+        shortcut = warm_x = None
+        if self.settings.unconstrained_shortcut:
+            shortcut, warm_x = self._unconstrained_plan(j, e, da if j is not None else None, dyn, f0)
+        if shortcut is not None:
+            st.unconstrained_solves += 1
+            w0, e1 = shortcut
+            status_ok, status = True, None
         else:
-            solver.update(l=l, u=u)
-        result = solver.solve(raise_error=False)
-        info = result.info
+            result = self._osqp_solve(key, e, dyn, f0, values, warm_x)
+            info = result.info
+            st.iterations.append(int(info.iter))
+            status_ok, status = info.status_val == self._solved_status, str(info.status)
+            if status_ok:
+                sol = result.x
+                w0, e1 = sol[nx : nx + nu], sol[nx + nu : 2 * nx + nu]
+        st.solve_times_s.append(clock() - solve_start)
         replan_s = clock() - t_start
         replan_cpu_s = time.thread_time() - cpu_start
-        st.solve_times_s.append(info.run_time)
         st.replan_times_s.append(replan_s)
         st.replan_cpu_s.append(replan_cpu_s)
-        st.iterations.append(int(info.iter))
-        if info.status_val != self._solved_status:
-            st.failures[str(info.status)] += 1
+        if not status_ok:
+            st.failures[status] += 1
             return None
         if replan_cpu_s > self.settings.solve_time_budget_s:
             st.failures["late"] += 1
             return None
-        sol = result.x
-        w0 = sol[nx : nx + nu]
         command = [float(f0_flat[i] + w0[i]) for i in range(4)]
         if not all(math.isfinite(c) for c in command):
             st.failures["non-finite"] += 1
@@ -696,10 +715,110 @@ class MPC:
         if not self._fits(command):  # OSQP meets the bounds to its tolerance only
             st.projected_solves += 1
             command = self._into_box(command)
-        e1 = sol[nx + nu : 2 * nx + nu]
         z_next = tuple(float(z_ref1[i] + e1[i]) for i in range(nx))
         z_start = tuple(z_ref0[i] + e[i] for i in range(nx))  # the measured state, angles unwrapped near z_ref0
         return (t_s, command, z_start, z_next)
+
+    def _osqp_solve(self, key, e: list, dyn: np.ndarray, f0: np.ndarray, values: np.ndarray, warm_x=None):
+        """The QP with its bounds by OSQP: only the numbers change (``l``, ``u``, and ``Ax``
+        when the knots moved), the sparsity is fixed. Warm-started from its last solution, or
+        with ``warm_x`` (the bound-free optimum) as the primal start and its last multipliers:
+        measured on the slow-motor circle's start, 20 iterations instead of 35-40."""
+        nx = self.nx
+        l, u = self._l, self._u
+        n_eq = self._n_eq
+        l[:nx] = e
+        u[:nx] = e
+        l[nx:n_eq] = dyn.ravel()
+        u[nx:n_eq] = l[nx:n_eq]
+        box = np.concatenate((f0, f0 @ self._base_matrix.T), axis=1).ravel()  # (f0, b0) per knot
+        l[n_eq:] = self._f_lo - box
+        u[n_eq:] = self._f_hi - box
+        solver = self._solver
+        if key != self._last_ax_key:
+            flat = np.concatenate((values.ravel(), self._constants))
+            solver.update(Ax=flat[self._perm], l=l, u=u)
+            self._last_ax_key = key
+        else:
+            solver.update(l=l, u=u)
+        if warm_x is not None:
+            solver.warm_start(x=warm_x)
+        return solver.solve(raise_error=False)
+
+    def _unconstrained_plan(self, j: int | None, e0: list, da: np.ndarray | None, dyn: np.ndarray, f0: np.ndarray):
+        """The QP's optimum without its rotor bounds, if that optimum keeps every bound: then
+        it *is* the QP's optimum (the QP is convex, and the bound-free optimum with zero
+        multipliers meets its KKT conditions). Returns ``((w_0, e_1), None)``, or, when a
+        bound is broken, ``(None, x)`` with ``x`` the bound-free optimum as OSQP's variables
+        (its primal warm start; OSQP then solves). The bound-free optimum is affine in the measured error
+        and the integral's acceleration offset, ``w = W_e e_0 + W_c [1, da]``, with the
+        maps precomputed per window (:meth:`_bound_free_maps`): a solve is one product."""
+        n = self.horizon
+        if j is not None:
+            maps = self.schedule["bound_free"]
+            w = maps["we"][j] @ e0 + maps["wc"][j] @ np.array((1.0, *da))
+            ad, bd = self.schedule["ad"][j : j + n], self.schedule["bd"][j : j + n]
+        else:
+            we, ad0, bd0 = self._held_bound_free
+            w = we @ e0
+            ad, bd = (ad0,) * n, (bd0,) * n
+        w = w.reshape(-1, 4)
+        f = f0 + w
+        b = f @ self._base_matrix.T
+        lo, hi = self._f_lo, self._f_hi
+        if f.min() >= lo and f.max() <= hi and b.min() >= lo and b.max() <= hi:  # NaN fails
+            return (w[0], ad[0] @ e0 + bd[0] @ w[0] + dyn[0]), None
+        e = np.asarray(e0, dtype=float)
+        x = [e]
+        for k in range(n):  # the states along the bound-free inputs
+            e = ad[k] @ e + bd[k] @ w[k] + dyn[k]
+            x += [w[k], e]
+        x = np.concatenate(x)
+        return None, (x if np.isfinite(x).all() else None)
+
+    def _bound_free_maps(self, ad: np.ndarray, bd: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The bound-free optimum of every window of ``N`` knots at once (batched over the
+        windows ``j``; knot ``k`` of window ``j`` is row ``j + k`` of ``ad, bd, c``), by the
+        Riccati recursion with affine terms. ``c`` (rows, nx, m) are the defect's columns,
+        ``c_k = C_k [1, da]``. With ``V_k(e) = e' P_k e + 2 e' p_k v`` the cost-to-go
+        (``P_N = P_f``, ``p_N = 0``, ``v`` the affine input)::
+
+            S_k = R + B_k' P_k+1 B_k,  K_k = S_k^-1 B_k' P_k+1 A_k,  H_k = P_k+1 C_k + p_k+1
+            w_k = -K_k e_k - S_k^-1 B_k' H_k v,  p_k = (A_k - B_k K_k)' H_k,  P_k = Q + A_k' P_k+1 (A_k - B_k K_k)
+
+        then rolled forward from ``e_0``. Returns ``W_e`` (windows, 4N, nx) and ``W_c``
+        (windows, 4N, m): ``w = W_e e_0 + W_c v``."""
+        n, nx = self.horizon, self.nx
+        n_win = ad.shape[0] - n + 1
+        m = c.shape[2]
+        q, r = self._q * self.dt_s, self._r * self.dt_s
+        p = np.broadcast_to(self._p_final, (n_win, nx, nx))
+        p_lin = np.zeros((n_win, nx, m))
+        gains, feeds, closed = [None] * n, [None] * n, [None] * n
+        for k in range(n - 1, -1, -1):
+            a, b, ck = ad[k : k + n_win], bd[k : k + n_win], c[k : k + n_win]
+            pb = p @ b
+            bt = np.swapaxes(b, 1, 2)
+            sol = np.linalg.solve(r + bt @ pb, np.concatenate((np.swapaxes(pb, 1, 2) @ a, bt @ (p @ ck + p_lin)), axis=2))
+            kk, kff = sol[:, :, :nx], sol[:, :, nx:]
+            acl = a - b @ kk
+            p_lin = np.swapaxes(acl, 1, 2) @ (p @ ck + p_lin)
+            gains[k], feeds[k], closed[k] = kk, kff, acl
+            if k:
+                p = q + np.swapaxes(a, 1, 2) @ (p @ acl)
+                p = 0.5 * (p + np.swapaxes(p, 1, 2))
+        we = np.empty((n_win, n, 4, nx))
+        wc = np.empty((n_win, n, 4, m))
+        phi = np.broadcast_to(np.eye(nx), (n_win, nx, nx))
+        psi = np.zeros((n_win, nx, m))
+        for k in range(n):
+            we[:, k] = -gains[k] @ phi
+            wc[:, k] = -(gains[k] @ psi + feeds[k])
+            if k < n - 1:
+                b = bd[k : k + n_win]
+                phi = closed[k] @ phi
+                psi = closed[k] @ psi - b @ feeds[k] + c[k : k + n_win]
+        return we.reshape(n_win, 4 * n, nx), wc.reshape(n_win, 4 * n, m)
 
     def _held_reference(self, reference: Reference):
         """The held reference: attitude and thrust from the reference acceleration and yaw,
@@ -732,6 +851,11 @@ class MPC:
             ad, bd = self._discrete(np.array(z0[:12])[None], u0[None])
             self._held_key = (roll, pitch, yaw, thrust)
             self._held_values = np.broadcast_to(self._knot_values(ad, bd)[0], (self.horizon, self._values_per_knot))
+            if self.settings.unconstrained_shortcut:  # an equilibrium: no defects
+                n = self.horizon
+                we, _ = self._bound_free_maps(np.broadcast_to(ad, (n, *ad.shape[1:])),
+                                              np.broadcast_to(bd, (n, *bd.shape[1:])), np.zeros((n, self.nx, 1)))
+                self._held_bound_free = (we[0], ad[0], bd[0])
         return z0, z1, f0, self._held_values
 
 
