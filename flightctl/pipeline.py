@@ -66,6 +66,12 @@ class ControlPipeline:
         self.controller.reset()
         self.lag.reset()
 
+    def new_setpoint(self) -> None:
+        """Tell a controller with a decimated outer loop that its reference just changed."""
+        hook = getattr(self.controller, "new_setpoint", None)
+        if hook is not None:
+            hook()
+
     def step(self, t_s: float, state: VehicleState, reference: Reference) -> MotorCommand:
         wrench = self.controller.update(t_s, state, reference)
         self.last_wrench = wrench

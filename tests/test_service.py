@@ -193,6 +193,31 @@ def test_mavlink_flight_agrees_with_in_process_flight(controller):
     assert over_mavlink == pytest.approx(in_process, rel=0.10)
 
 
+@pytest.mark.parametrize("controller", ["pd", "lqr"])
+def test_a_setpoint_reaches_the_motor_commands_within_one_attitude_period(controller, tmp_path):
+    """Issue 3's target, read from the flight log (lockstep: log time is vehicle time): from
+    a step setpoint's arrival to the actuator message of the first tick that flew it and
+    answered it with a torque jump. pd's position loop runs at 100 Hz, so without re-running
+    it on a new setpoint 4 steps in 5 would wait 2-8 ms; lqr runs whole every tick."""
+    from flightctl.log.reader import read_log, setpoint_response_latencies_s
+
+    s = start_stack(controller, serve_args=("--log-dir", str(tmp_path)))
+    try:
+        api = s.api
+        take_off(api, 1.0)
+        api.position_ned(0.0, 0.0, -1.0)
+        assert api.command(SET_MODE, 1, 6, 0).result == 0
+        for k in range(8):
+            x = 0.3 * (k % 2 == 0)
+            api.fly_for(0.3 + 0.0007 * k, lambda x=x: api.position_ned(x, 0.0, -1.0))  # phases vary
+    finally:
+        s.stop()
+    (path,) = tmp_path.glob("*.mcap")
+    latencies = setpoint_response_latencies_s(read_log(path, topics=("/mavlink", "/setpoint", "/control")))
+    assert len(latencies) == 8
+    assert max(latencies) < 0.002 + 1e-5, latencies  # one 500 Hz attitude period (log stamps are whole us)
+
+
 @pytest.mark.parametrize("controller", ["mpc", "feedback-linearization"])
 def test_the_advanced_controllers_fly_offboard_setpoints_through_mavlink(controller):
     """`flightctl serve --controller mpc | feedback-linearization`: they fly plain setpoints (the

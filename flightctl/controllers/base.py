@@ -3,7 +3,8 @@
 Every controller is a plain object with ``update(t_s, state, reference) -> Wrench`` and
 ``reset()``, called at the attitude-loop rate. A cascaded controller runs its outer
 (position) loop on an integer divider of that rate, Crazyflie style, keyed to ``t_s`` so a
-run is deterministic. Nothing here does I/O.
+run is deterministic; it may offer ``new_setpoint()``, which the MAVLink service calls when
+an offboard setpoint arrives, to run that loop at the next tick. Nothing here does I/O.
 """
 
 from __future__ import annotations

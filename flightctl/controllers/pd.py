@@ -161,6 +161,12 @@ class CascadedPD:
     def attitude_target(self) -> AttitudeTarget:
         return self._target
 
+    def new_setpoint(self) -> None:
+        """A new setpoint arrived (MAVLink offboard): the position loop runs at the next tick,
+        then every period from there, so the setpoint reaches the motors within one
+        attitude period instead of waiting up to a position period."""
+        self._divider.reset()
+
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         if self._divider.due(t_s):
             self._target = self.position.update(t_s, state, reference)

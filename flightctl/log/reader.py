@@ -147,6 +147,49 @@ def flight_arrays(contents: LogContents) -> FlightArrays:
     return FlightArrays(meta.get("controller", "?"), "log", t_s, pos, vel, ref_p, ref_v, rotors)
 
 
+def setpoint_response_latencies_s(contents: LogContents, min_step_m: float = 0.05, window_s: float = 0.02) -> list[float]:
+    """For each position setpoint step received (a SET_POSITION_TARGET_LOCAL_NED whose position
+    moved by at least ``min_step_m`` from the previous one's), the log time from its arrival to
+    the HIL_ACTUATOR_CONTROLS of the tick that answered it: the first tick flying the new
+    setpoint whose torque jump is at least half the largest jump within ``window_s`` of the
+    arrival (a step answers with one big jump when the loop that sees it runs). A step that was
+    never flown is left out. Needs ``/mavlink``, ``/setpoint`` and ``/control``."""
+    mavlink = contents.messages.get("/mavlink", [])
+    setpoints = contents.messages.get("/setpoint", [])
+    controls = contents.messages.get("/control", [])
+    steps, last = [], None
+    for t, m in mavlink:
+        if m["direction"] == "in" and m["name"] == "SET_POSITION_TARGET_LOCAL_NED" and m["fields"]:
+            f = m["fields"]
+            ned = (f["x"], f["y"], f["z"])
+            if last is not None and math.dist(ned, last) >= min_step_m:
+                steps.append((t, (ned[1], ned[0], -ned[2])))  # NED -> ENU, as the edge converts
+            if last is None or math.dist(ned, last) >= min_step_m:
+                last = ned
+    actuators = [t for t, m in mavlink if m["direction"] == "out" and m["name"] == "HIL_ACTUATOR_CONTROLS"]
+    ticks = [t for t, _ in controls]
+    torques = [m["torque_n_m"] for _, m in controls]
+    jumps = [0.0] + [math.dist(a, b) for a, b in zip(torques, torques[1:])]
+    flown = {t: m.get("position_m") for t, m in setpoints}
+    latencies = []
+    for t_rx, enu in steps:
+        first = int(np.searchsorted(ticks, t_rx, side="right"))
+        end = int(np.searchsorted(ticks, t_rx + window_s * 1e9, side="right"))
+        window = [k for k in range(first, end)
+                  if flown.get(ticks[k]) is not None and None not in flown[ticks[k]]
+                  and math.dist(flown[ticks[k]], enu) < 1e-3]
+        if not window:
+            continue
+        biggest = max(jumps[k] for k in window)
+        k = next(k for k in window if jumps[k] >= 0.5 * biggest)
+        # the tick's own actuator message: the last one sent by its stamp (in real time the
+        # tick is logged after it sends; in lockstep both carry the tick's vehicle time)
+        a = int(np.searchsorted(actuators, ticks[k], side="right")) - 1
+        if a >= 0 and actuators[a] >= t_rx:
+            latencies.append((actuators[a] - t_rx) * 1e-9)
+    return latencies
+
+
 # -- flightctl log info ---------------------------------------------------------------------------------
 
 

@@ -439,6 +439,7 @@ class Daemon:
             self.statustext(SEVERITY_WARNING, str(exc), link=link)
             return
         self.commander.offboard_reference(reference, msg.time_boot_ms * 1e-3)
+        self.pipeline.new_setpoint()  # a decimated position loop runs at the next tick
 
     def on_attitude_target(self, link: Link, msg) -> None:
         try:
