@@ -214,6 +214,9 @@ class Quadrotor:
         (ax1, ax2, ax3, ax4) = (a / ixx for a in row_x)
         (ay1, ay2, ay3, ay4) = (a / iyy for a in row_y)
         (az1, az2, az3, az4) = (a / izz for a in row_z)
+        # The same constants for step(), which writes both closures out.
+        self._constants = (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass,
+                           ax1, ax2, ax3, ax4, ay1, ay2, ay3, ay4, az1, az2, az3, az4)
 
         def wrench(w1, w2, w3, w4):
             f1, f2, f3, f4 = kf * w1 * w1, kf * w2 * w2, kf * w3 * w3, kf * w4 * w4
@@ -274,6 +277,12 @@ class Quadrotor:
         """
         if self.status is not ExitStatus.RUNNING:
             return self.status
+        # The airframe constants of _build_rigid_body's closures, as locals: the four stages
+        # and both rotor wrenches are written out below rather than called (six calls with
+        # up to 15 arguments and a 10-tuple returned cost ~10 % of the step), operation for
+        # operation as wrench() and rigid_body() do them.
+        (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass, ax_1, ax_2, ax_3, ax_4, ay_1, ay_2, ay_3, ay_4,
+         az_1, az_2, az_3, az_4) = self._constants
         w_max = self._w_max
         c1, c2, c3, c4 = rotor_speed_cmd_rad_s
         c1 = 0.0 if not c1 > 0.0 else w_max if c1 > w_max else c1
@@ -281,42 +290,97 @@ class Quadrotor:
         c3 = 0.0 if not c3 > 0.0 else w_max if c3 > w_max else c3
         c4 = 0.0 if not c4 > 0.0 else w_max if c4 > w_max else c4
         h = self.dt_s
-        if self._still_air:
-            wind = wind_mid = wind_end = ZERO3
-        else:
-            t = self.t_s
-            wind = self.wind.velocity_m_s(t)
-            wind_mid = self.wind.velocity_m_s(t + 0.5 * h)
-            wind_end = self.wind.velocity_m_s(t + h)
         px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, w1, w2, w3, w4 = self._s
         dh, de = self._decay_half, self._decay_full
         m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
         e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
-        f = self._rigid_body
-        wrench = self._wrench
         # Thrust per mass and angular accelerations at t (the previous step's end, kept),
-        # t + h/2 (stages 2 and 3) and t + h.
+        # t + h/2 (stages 2 and 3) and t + h: wrench(m1..m4) and wrench(e1..e4).
         a1, x1, y1, z1 = self._start_wrench
-        _, am, xm, ym, zm = wrench(m1, m2, m3, m4)
-        thrust_end_n, ae, xe, ye, ze = wrench(e1, e2, e3, e4)
+        f1, f2, f3, f4 = kf * m1 * m1, kf * m2 * m2, kf * m3 * m3, kf * m4 * m4
+        am = (f1 + f2 + f3 + f4) * inv_m
+        xm = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
+        ym = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
+        zm = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
+        f1, f2, f3, f4 = kf * e1 * e1, kf * e2 * e2, kf * e3 * e3, kf * e4 * e4
+        thrust_end_n = f1 + f2 + f3 + f4
+        ae = thrust_end_n * inv_m
+        xe = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
+        ye = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
+        ze = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
         hh = 0.5 * h
         h6 = h / 6.0
-        # The same step sizes for the quaternion, halved: f() returns 2 q'.
+        # The same step sizes for the quaternion, halved: the stages form 2 q' (see
+        # _build_rigid_body).
         qh, qhh, qh6 = 0.5 * h, 0.25 * h, h / 12.0
-        # Classical RK4 stages; each stage's velocity is the position derivative.
-        ax1, ay1, az1, dw1, dx1, dy1, dz1, dp1, dq1, dr1 = f(vx, vy, vz, qw, qx, qy, qz, p, q, r, a1, x1, y1, z1, wind)
+        # Classical RK4 stages; each stage's velocity is the position derivative. In each:
+        # the body z axis (third column of R(q)), the acceleration along it less gravity (and
+        # drag against the air), 2 q' = q * (0, w), and Euler's equations.
+        if drag:
+            if self._still_air:
+                wind = wind_mid = wind_end = ZERO3
+            else:
+                t = self.t_s
+                wind = self.wind.velocity_m_s(t)
+                wind_mid = self.wind.velocity_m_s(t + 0.5 * h)
+                wind_end = self.wind.velocity_m_s(t + h)
+        # stage 1, at t
+        b3x, b3y, b3z = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+        ax1, ay1, az1 = a1 * b3x, a1 * b3y, a1 * b3z - g
+        if drag:
+            ax1 -= drag_per_mass * (vx - wind[0])
+            ay1 -= drag_per_mass * (vy - wind[1])
+            az1 -= drag_per_mass * (vz - wind[2])
+        dw1 = -(qx * p + qy * q + qz * r)
+        dx1 = qw * p + qy * r - qz * q
+        dy1 = qw * q - qx * r + qz * p
+        dz1 = qw * r + qx * q - qy * p
+        dp1, dq1, dr1 = x1 - gyro_x * q * r, y1 - gyro_y * p * r, z1 - gyro_z * p * q
+        # stage 2, at t + h/2 along stage 1
         vx2, vy2, vz2 = vx + hh * ax1, vy + hh * ay1, vz + hh * az1
-        ax2, ay2, az2, dw2, dx2, dy2, dz2, dp2, dq2, dr2 = f(
-            vx2, vy2, vz2, qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1,
-            p + hh * dp1, q + hh * dq1, r + hh * dr1, am, xm, ym, zm, wind_mid)
+        sw, sx, sy, sz = qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1
+        sp, sq, sr = p + hh * dp1, q + hh * dq1, r + hh * dr1
+        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+        ax2, ay2, az2 = am * b3x, am * b3y, am * b3z - g
+        if drag:
+            ax2 -= drag_per_mass * (vx2 - wind_mid[0])
+            ay2 -= drag_per_mass * (vy2 - wind_mid[1])
+            az2 -= drag_per_mass * (vz2 - wind_mid[2])
+        dw2 = -(sx * sp + sy * sq + sz * sr)
+        dx2 = sw * sp + sy * sr - sz * sq
+        dy2 = sw * sq - sx * sr + sz * sp
+        dz2 = sw * sr + sx * sq - sy * sp
+        dp2, dq2, dr2 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+        # stage 3, at t + h/2 along stage 2
         vx3, vy3, vz3 = vx + hh * ax2, vy + hh * ay2, vz + hh * az2
-        ax3, ay3, az3, dw3, dx3, dy3, dz3, dp3, dq3, dr3 = f(
-            vx3, vy3, vz3, qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2,
-            p + hh * dp2, q + hh * dq2, r + hh * dr2, am, xm, ym, zm, wind_mid)
+        sw, sx, sy, sz = qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2
+        sp, sq, sr = p + hh * dp2, q + hh * dq2, r + hh * dr2
+        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+        ax3, ay3, az3 = am * b3x, am * b3y, am * b3z - g
+        if drag:
+            ax3 -= drag_per_mass * (vx3 - wind_mid[0])
+            ay3 -= drag_per_mass * (vy3 - wind_mid[1])
+            az3 -= drag_per_mass * (vz3 - wind_mid[2])
+        dw3 = -(sx * sp + sy * sq + sz * sr)
+        dx3 = sw * sp + sy * sr - sz * sq
+        dy3 = sw * sq - sx * sr + sz * sp
+        dz3 = sw * sr + sx * sq - sy * sp
+        dp3, dq3, dr3 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+        # stage 4, at t + h along stage 3
         vx4, vy4, vz4 = vx + h * ax3, vy + h * ay3, vz + h * az3
-        ax4, ay4, az4, dw4, dx4, dy4, dz4, dp4, dq4, dr4 = f(
-            vx4, vy4, vz4, qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3,
-            p + h * dp3, q + h * dq3, r + h * dr3, ae, xe, ye, ze, wind_end)
+        sw, sx, sy, sz = qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3
+        sp, sq, sr = p + h * dp3, q + h * dq3, r + h * dr3
+        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+        ax4, ay4, az4 = ae * b3x, ae * b3y, ae * b3z - g
+        if drag:
+            ax4 -= drag_per_mass * (vx4 - wind_end[0])
+            ay4 -= drag_per_mass * (vy4 - wind_end[1])
+            az4 -= drag_per_mass * (vz4 - wind_end[2])
+        dw4 = -(sx * sp + sy * sq + sz * sr)
+        dx4 = sw * sp + sy * sr - sz * sq
+        dy4 = sw * sq - sx * sr + sz * sp
+        dz4 = sw * sr + sx * sq - sy * sp
+        dp4, dq4, dr4 = xe - gyro_x * sq * sr, ye - gyro_y * sp * sr, ze - gyro_z * sp * sq
         qw += qh6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)
         qx += qh6 * (dx1 + 2.0 * (dx2 + dx3) + dx4)
         qy += qh6 * (dy1 + 2.0 * (dy2 + dy3) + dy4)
