@@ -31,10 +31,11 @@ FETCH_SPACING_S = 2.5  # > pymavlink's 2 s param_fetch_all throttle
 def main() -> None:
     ports = Ports.free()
     procs = start_processes(ports, lockstep=False, serve_args=("--no-lockstep", "--no-log"))
-    t0 = time.monotonic()
-    console = start_mavproxy(ports.gcs_remote)
     needle = f"Received {len(PARAMETERS)} parameters"
+    console = None
     try:
+        t0 = time.monotonic()
+        console = start_mavproxy(ports.gcs_remote)
         console.wait_for("Mode LOITER", 60.0)  # MAVProxy has seen the vehicle's heartbeat
         seen_s = time.monotonic() - t0
         console.wait_for(needle, 60.0)
@@ -45,11 +46,12 @@ def main() -> None:
             for _ in range(FETCHES):
                 fetches[ftp].append(_fetch(console, needle))
     finally:
-        try:
-            console.send("exit")
-            console.proc.wait(timeout=10)
-        except Exception:  # noqa: BLE001
-            console.proc.kill()
+        if console is not None:
+            try:
+                console.send("exit")
+                console.proc.wait(timeout=10)
+            except Exception:  # noqa: BLE001
+                console.proc.kill()
         procs.stop()
     print(f"MAVProxy start to '{needle}': {first_s:.2f} s; from seeing the vehicle: {first_s - seen_s:.2f} s "
           "(its FTP attempt, the NAK, and its fallback on its next 1 s check)")

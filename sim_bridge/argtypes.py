@@ -55,7 +55,11 @@ def port(text: str) -> int:
 
 
 def host_port(text: str) -> tuple[str, int]:
+    """A peer to connect or send to: HOST:PORT with a real port (0 only means "any" when binding)."""
     host, sep, number = text.rpartition(":")
     if not sep or not host:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT (got {text!r})")
-    return host, port(number)
+    value = port(number)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"a remote port must be 1-65535 (got 0 in {text!r})")
+    return host, value

@@ -236,7 +236,11 @@ def test_flight_log_of_a_lockstep_flight_has_every_channel_and_plots(tmp_path):
     assert contents.complete, contents.problem
     meta = contents.metadata["flightctl"]
     assert meta["time_base"] == "sim" and meta["controller"] == "pd"
-    assert "MPC_XY_P" in contents.metadata["flightctl.params"] or len(contents.metadata["flightctl.params"]) > 20
+    from flightctl.service.parameters import PARAMETERS
+
+    logged = contents.metadata["flightctl.params"]
+    assert set(logged) == {spec.name16 for spec in PARAMETERS}  # the params in force, every one
+    assert float(logged["PD_POS_KP_X"]) == 17.0 and int(logged["RATE_ATT_HZ"]) == 500
     # every control tick at 500 Hz of sim time, each with its setpoint and motor command
     ticks = contents.counts["/vehicle/state"]
     stamps = [t for t, _ in contents.messages["/vehicle/state"]]
@@ -354,3 +358,35 @@ def test_slow_disk_drops_log_records_not_control_ticks(tmp_path):
     # on an idle 2-core machine, ~2 % with or without logging while four other test runs
     # share it (measured side by side); 5 % leaves room for that.
     assert misses / (ticks + misses) < 0.05
+
+
+def test_flight_arrays_take_a_logged_null_as_nan(tmp_path):
+    """A non-finite state is logged as JSON null; plotting such a log must not raise."""
+    from flightctl.log.reader import LogContents
+
+    contents = LogContents(tmp_path / "x.mcap")
+    contents.messages["/vehicle/state"] = [
+        (0, {"position_m": [0.0, 0.0, 1.0], "velocity_m_s": [0.0, 0.0, 0.0]}),
+        (2_000_000, {"position_m": [None, 0.0, 1.0], "velocity_m_s": [0.0, None, 0.0]}),
+    ]
+    contents.messages["/motors"] = [(2_000_000, {"rotor_speed_rad_s": [1.0, None, 1.0, 1.0]})]
+    flight = flight_arrays(contents)
+    assert math.isnan(flight.position_m[1, 0]) and flight.position_m[1, 2] == 1.0
+    assert math.isnan(flight.velocity_m_s[1, 1]) and math.isnan(flight.rotor_speed_cmd_rad_s[1, 1])
+
+
+def test_a_malformed_datagram_does_not_swallow_the_next_ones(tmp_path):
+    """UDP datagrams stand alone: a cut-short frame is logged as BAD_DATA and the following
+    datagrams' frames are all logged and decoded (a stream splitter once held them as the
+    tail of a bogus 44-byte frame)."""
+    from flightctl.log.writer import DATAGRAM, LogWriter
+
+    hb = mavlink.MAVLink(None, 255, 190).heartbeat_encode(6, 8, 0, 0, 4).pack(MAV)
+    path = tmp_path / "x.mcap"
+    writer = LogWriter(path, {}, decode_peers=("gcs",))
+    for k, data in enumerate((b"\xfd\x20", hb, hb + hb[:5])):
+        writer.write((DATAGRAM, 1_000_000 * (k + 1), "in", "gcs", "127.0.0.1:14550", data))
+    writer.close()
+    logged = [m for _, m in read_log(path, topics=("/mavlink",)).messages["/mavlink"]]
+    assert [m["name"] for m in logged] == ["BAD_DATA", "HEARTBEAT", "HEARTBEAT", "BAD_DATA"]
+    assert all(m["fields"]["type"] == 6 for m in logged if m["name"] == "HEARTBEAT")

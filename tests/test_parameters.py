@@ -98,6 +98,17 @@ def test_sets_are_checked_for_range_type_and_armed(store):
     assert store.service_params().takeoff_alt_m == 1.5
 
 
+def test_a_real32_set_at_its_declared_bounds_is_accepted():
+    from flightctl.service.parameters import check_value
+
+    for name in ("LQR_R_T", "GF_MAX_HOR_DIST", "PD_POS_KP_X"):
+        spec = ParameterStore.spec(name)
+        for bound in (spec.minimum, spec.maximum):  # float32(1e-6) < 1e-6: once refused
+            value, reason = check_value(spec, decode_value(MAV_PARAM_TYPE_REAL32, encode_value(spec, bound)))
+            assert reason is None, reason
+    assert check_value(ParameterStore.spec("LQR_R_T"), 0.9e-6)[1] is not None
+
+
 def test_loop_rates_must_divide(store):
     assert store.set("RATE_ATT_HZ", 300, armed=False)[0] is False  # 1000 / 300 is not whole
     ok, why = store.set("RATE_ATT_HZ", 125, armed=False)  # divides 1000 but not a multiple of 100
@@ -315,6 +326,76 @@ def test_lqr_weights_are_recomputed_off_the_tick_and_swapped_whole(setup):
         assert (old.controller.inner.gain_matrix == old_k).all()
         new_k = d.pipeline.controller.inner.gain_matrix
         assert abs(new_k[:, 0]).max() > 1.5 * abs(old_k[:, 0]).max()  # heavier x weight: stiffer x gain
+
+    asyncio.run(run())
+
+
+def _in_process_daemon(setup, controller: str):
+    """A Daemon without sockets and a link that collects what it sends."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from flightctl.service.daemon import Daemon, ServeOptions
+
+    class FakeLink:
+        mav = mavlink.MAVLink(None)
+        sent: list = []
+
+        def send(self, msg):
+            self.sent.append(msg)
+
+    d = Daemon(setup, ServeOptions(controller=controller))
+    d.links = [FakeLink()]
+    return d, d.links[0]
+
+
+def _set(d, link, name: str, value) -> float | int:
+    spec = ParameterStore.spec(name)
+    param_type = MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32
+    d.on_gcs_message(link, link.mav.param_set_encode(1, 1, name.encode(), encode_value(spec, value), param_type))
+    return param_value(link.sent[-1])
+
+
+def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup):
+    """mpc at a 25 Hz position rate, then RATE_ATT_HZ 125: the MPC's own 50 Hz no longer
+    divides the tick, its design fails in the executor, and the set is refused. Nothing of it
+    may have taken effect (the loop grid and setup were once switched before the build), and
+    a service parameter set while the build ran stays in force and in the store."""
+    import asyncio
+
+    async def run():
+        d, link = _in_process_daemon(setup, "mpc")
+        assert _set(d, link, "RATE_POS_HZ", 25) == 25
+        await d.parameters.pending
+        await asyncio.sleep(0)
+        old_pipeline = d.pipeline
+        assert _set(d, link, "RATE_ATT_HZ", 125) == 125  # echoed at once; the design runs off the tick
+        assert _set(d, link, "COM_OF_LOSS_T", 2.5) == 2.5  # meanwhile
+        await asyncio.wait([d.parameters.pending])
+        await asyncio.sleep(0)
+        assert param_value(link.sent[-1]) == 500 and param_name(link.sent[-1]) == "RATE_ATT_HZ"  # the refusal's echo
+        assert d._attitude_hz == 500 and d.setup.params.rates.attitude_hz == 500
+        assert d.attitude_stats.period_s == pytest.approx(0.002)
+        assert d.pipeline is old_pipeline
+        assert d.parameters.store.values[ParameterStore.index_of("RATE_ATT_HZ")] == 500
+        assert d.parameters.store.values[ParameterStore.index_of("COM_OF_LOSS_T")] == 2.5
+        assert d.commander.params.offboard_loss_timeout_s == 2.5
+
+    asyncio.run(run())
+
+
+def test_lqr_weights_reach_the_mpc_fallback(setup):
+    """The MPC hands a failed solve's tick to the hover LQR built from the lqr: weights, so an
+    LQR_Q_* set under CTRL_SEL mpc must rebuild it (it used to be accepted and ignored)."""
+    import asyncio
+
+    async def run():
+        d, link = _in_process_daemon(setup, "mpc")
+        old_k = d.pipeline.controller.fallback.gain_matrix.copy()
+        assert _set(d, link, "LQR_Q_X", 8.0e-3) == pytest.approx(8.0e-3)
+        await d.parameters.pending
+        await asyncio.sleep(0)
+        new_k = d.pipeline.controller.fallback.gain_matrix
+        assert abs(new_k[:, 0]).max() > 1.5 * abs(old_k[:, 0]).max()
 
     asyncio.run(run())
 

@@ -116,6 +116,10 @@ def _describe(exc: Exception) -> str:
 # -- the flight, as arrays -----------------------------------------------------------------------------
 
 
+def _nan_for_null(values) -> list[float]:
+    return [math.nan if v is None else v for v in values]
+
+
 def flight_arrays(contents: LogContents) -> FlightArrays:
     """State, setpoint and motor histories joined on their tick's log time. A tick whose
     setpoint or motor record was dropped has NaN there."""
@@ -132,17 +136,17 @@ def flight_arrays(contents: LogContents) -> FlightArrays:
     rotors = np.full((n, 4), np.nan)
     for k, (t, s) in enumerate(states):
         t_s[k] = (t - t0) * 1e-9
-        pos[k] = s["position_m"]
-        vel[k] = s["velocity_m_s"]
+        pos[k] = _nan_for_null(s["position_m"])  # a non-finite value was logged as null
+        vel[k] = _nan_for_null(s["velocity_m_s"])
         sp = setpoints.get(t)
         if sp is not None:
             if sp.get("position_m") is not None:
-                ref_p[k] = [math.nan if v is None else v for v in sp["position_m"]]
+                ref_p[k] = _nan_for_null(sp["position_m"])
             if sp.get("velocity_m_s") is not None:
-                ref_v[k] = [math.nan if v is None else v for v in sp["velocity_m_s"]]
+                ref_v[k] = _nan_for_null(sp["velocity_m_s"])
         mc = motors.get(t)
         if mc is not None:
-            rotors[k] = mc["rotor_speed_rad_s"][:4]
+            rotors[k] = _nan_for_null(mc["rotor_speed_rad_s"][:4])
     meta = contents.metadata.get("flightctl", {})
     return FlightArrays(meta.get("controller", "?"), "log", t_s, pos, vel, ref_p, ref_v, rotors)
 

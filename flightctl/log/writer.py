@@ -30,6 +30,7 @@ from flightctl.log.schemas import CHANNELS, SCHEMAS, schema_bytes
 
 PROFILE = ""  # no ROS profile: plain JSON channels
 TICK, DATAGRAM, TEXT = "tick", "mavlink", "text"
+STREAM_PEERS = frozenset({"sim"})  # links over TCP (the simulator's); the others are UDP datagrams
 KINDS = (TICK, DATAGRAM, TEXT)
 
 
@@ -122,7 +123,7 @@ class LogWriter:
             _, t_ns, direction, peer, address, data = item
             key = (direction, peer)
             splitter = self._splitters.get(key)
-            if splitter is None:
+            if splitter is None and peer in STREAM_PEERS:
                 splitter = self._splitters[key] = FrameSplitter()
             decoder = None
             if peer in self._decode_peers:
@@ -131,9 +132,15 @@ class LogWriter:
                     decoder = self._decoders[key] = mavlink.MAVLink(None)
                     decoder.robust_parsing = True
             label = f"{peer} {address}" if address else peer
-            for frame in splitter.feed(data):
+            if peer in STREAM_PEERS:  # TCP: a read ends anywhere, the rest comes in the next one
+                frames, tail = splitter.feed(data), b""
+            else:  # UDP: each datagram on its own
+                frames, tail = records.split_datagram(data)
+            for frame in frames:
                 fields = records.decoded_fields(decoder, frame) if decoder is not None else None
                 self._add("/mavlink", t_ns, records.mavlink_message(t_ns, direction, label, frame, fields))
+            if tail:
+                self._add("/mavlink", t_ns, records.mavlink_message(t_ns, direction, label, tail, None, truncated=True))
         elif kind == TEXT:
             _, t_ns, severity, text, failsafe, name = item
             self._add("/log", t_ns, records.log_message(t_ns, severity, text, name))

@@ -54,6 +54,7 @@ INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 #: Controllers whose build solves a design problem (Riccati, a QP's setup: milliseconds to
 #: tens of them): built in the executor and swapped in whole when done, never on a tick.
 DESIGNED_OFF_TICK = ("lqr", "mpc")
+LQR_USERS = ("lqr", "mpc")  # pipelines built from the lqr: weights (the MPC's fallback is the hover LQR)
 
 
 @dataclass(frozen=True)
@@ -179,11 +180,14 @@ def check_value(spec: ParamSpec, value) -> tuple[float | int | None, str | None]
         if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
             return None, f"{name}: must be an integer"
         value = int(value)
+        low, high = spec.minimum, spec.maximum
     else:
         value = _float32(float(value))
         if not math.isfinite(value):
             return None, f"{name}: not finite"
-    if not spec.minimum <= value <= spec.maximum:
+        # the bounds as a ground station sees them: float32(1e-6) is a hair under 1e-6
+        low, high = _float32(spec.minimum), _float32(spec.maximum)
+    if not low <= value <= high:
         return None, f"{name} {value:g} outside {spec.minimum:g}..{spec.maximum:g}"
     if name == "GF_ACTION" and value == 4:
         return None, "GF_ACTION 4 (terminate) is not supported"
@@ -379,23 +383,27 @@ class ParameterService:
         old_values = list(self.store.values)
         accepted, reason = self.store.set(name, decode_value(param_type, raw), self.daemon.commander.armed, type_name)
         if accepted and self.store.values != old_values:
-            reason = self.apply(PARAMETERS[index], old_values)
+            reason = self.apply(PARAMETERS[index], old_values[index])
             if reason:
-                self.store.values = old_values
+                self.store.values[index] = old_values[index]
         if reason:
             self.daemon.statustext(SEVERITY_WARNING, f"param refused: {reason}", link=link)
         self.send_value(link, index)
 
     # -- applying ------------------------------------------------------------------------------------
 
-    def apply(self, spec: ParamSpec, old_values: list) -> str | None:
-        """Make the stored values take effect (between ticks); a reason if that failed."""
+    def apply(self, spec: ParamSpec, old_value) -> str | None:
+        """Make the stored values take effect (between ticks); a reason if that failed.
+
+        A design built off the tick (DESIGNED_OFF_TICK) commits nothing until it has built:
+        if it fails, only this parameter goes back to ``old_value``, and the loop rates, the
+        setup and the pipelines stay as they were."""
         d = self.daemon
         if spec.yaml_key.startswith("service."):
             d.commander.params = self.store.service_params()
             return None
-        if spec.yaml_key.startswith("lqr.") and self.store.controller != "lqr":
-            return None  # only an LQR pipeline uses them; it is built when CTRL_SEL selects it
+        if spec.yaml_key.startswith("lqr.") and self.store.controller not in LQR_USERS:
+            return None  # only these pipelines use them; one is built when CTRL_SEL selects it
         params = self.store.flight_params()
         controller = self.store.controller
         rates_changed = spec.yaml_key.startswith("rates_hz.")
@@ -408,18 +416,22 @@ class ParameterService:
         except Exception as exc:  # noqa: BLE001 - a design that does not build is refused
             return f"{spec.name16}: {exc}"[:45]
         self.generation += 1
-        d.setup = replace(d.setup, params=params)
-        d.attitude_fallback = self._carry_over(d.attitude_fallback, fallback)
-        if rates_changed:
-            self._apply_rates(params)
-        if controller not in DESIGNED_OFF_TICK:
-            d.pipeline = self._carry_over(d.pipeline, pipeline)
+
+        def commit(new_pipeline) -> None:
+            d.setup = replace(d.setup, params=params)
+            d.attitude_fallback = self._carry_over(d.attitude_fallback, fallback)
+            if rates_changed:
+                self._apply_rates(params)
+            d.pipeline = self._carry_over(d.pipeline, new_pipeline)
             d.options.controller = controller
+
+        if controller not in DESIGNED_OFF_TICK:
+            commit(pipeline)
             return None
-        self._build_off_tick(controller, params, spec, old_values)
+        self._build_off_tick(controller, params, spec, old_value, commit)
         return None
 
-    def _build_off_tick(self, controller: str, params: FlightParams, spec: ParamSpec, old_values: list) -> None:
+    def _build_off_tick(self, controller: str, params: FlightParams, spec: ParamSpec, old_value, commit) -> None:
         from flightctl.flight import build_pipeline
 
         d = self.daemon
@@ -431,14 +443,14 @@ class ParameterService:
             if generation != self.generation:
                 return  # a newer build overtook this one
             exc = fut.exception()
+            index = PARAMETERS.index(spec)
             if exc is not None:
-                self.store.values = old_values
+                self.store.values[index] = old_value  # sets made meanwhile stay
                 d.statustext(SEVERITY_WARNING, f"param refused: {spec.name16}: {controller} design failed"[:50])
                 for link in d.links:
-                    self.send_value(link, PARAMETERS.index(spec))
+                    self.send_value(link, index)
                 return
-            d.pipeline = self._carry_over(d.pipeline, fut.result())
-            d.options.controller = controller
+            commit(fut.result())
             d.statustext(SEVERITY_INFO, f"{controller} gains recomputed" if controller == "lqr" else f"{controller} ready")
 
         future.add_done_callback(done)
