@@ -63,7 +63,7 @@ from dataclasses import dataclass  # noqa: E402
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_bridge import wire  # noqa: E402
+from sim_bridge import eventloop, wire  # noqa: E402
 from sim_bridge.argtypes import finite_float, non_negative_float, port, positive_float, positive_int
 from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, Airframe, load_airframe  # noqa: E402
 from sim_bridge.paramfile import ParamError  # noqa: E402
@@ -480,7 +480,7 @@ class SimServer:
                 # that lives on the wall clock then keeps up with the vehicle).
                 if not self._paced:
                     self._paced = True
-                    asyncio.get_running_loop().call_later(delay, self._paced_step)
+                    asyncio.get_running_loop().call_later(eventloop.timer_delay_s(delay), self._paced_step)
                 return
             self.sim.advance_to_next_sensor_step()
             self._send_step()
@@ -532,7 +532,7 @@ class SimServer:
                 if sim.sensor_due:
                     self._send_step()
             next_t = base_t + (sim.step_index - base_step + 1) * dt
-            await asyncio.sleep(max(0.0, next_t - clock()))
+            await asyncio.sleep(eventloop.timer_delay_s(next_t - clock()))
 
     async def _watch_lockstep(self) -> None:
         while self.lockstep_active:
@@ -688,7 +688,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sim_bridge: {exc}", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(serve(cfg))
+        return eventloop.run(serve(cfg))
     except KeyboardInterrupt:  # SIGINT before the handlers were installed
         return 0
 

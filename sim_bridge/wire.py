@@ -62,32 +62,44 @@ class Codec:
             self._slices.append((name, start, count))
             start += count or 1
         self._crc_tail = bytes([self.crc_extra])
+        self._pack_payload = self._build_payload_packer()
+        self._fill = self._build_filler()
+
+    def _build_payload_packer(self):
+        """``payload(*declared) -> bytes``: one ``struct.pack`` call with the declared
+        arguments put in wire order and the arrays unpacked in place, compiled once from
+        pymavlink's tables (as :func:`collections.namedtuple` compiles its class), since a
+        Python loop over the fields cost most of a frame's packing time."""
+        declared_at_wire = [0] * len(self._wire_of_declared)
+        for declared, position in enumerate(self._wire_of_declared):
+            declared_at_wire[position] = declared
+        args = ", ".join(f"f{i}" for i in range(len(declared_at_wire)))
+        wire_args = ", ".join(("*" if n else "") + f"f{i}" for i, n in zip(declared_at_wire, self._wire_arrays))
+        namespace = {"_pack": self._struct.pack}
+        exec(f"def payload({args}):\n    return _pack({wire_args})\n", namespace)  # noqa: S102 - our own text
+        return namespace["payload"]
+
+    def _build_filler(self):
+        """``fill(attributes, values)``: the struct-order ``values`` into an attribute dict,
+        by name, arrays as lists (compiled once, as :meth:`_build_payload_packer`)."""
+        items = ", ".join(
+            f"{name!r}: list(v[{start}:{start + count}])" if count else f"{name!r}: v[{start}]"
+            for name, start, count in self._slices
+        )
+        namespace: dict = {}
+        exec(f"def fill(d, v):\n    d.update({{{items}}})\n", namespace)  # noqa: S102 - our own text
+        return namespace["fill"]
 
     # -- packing ----------------------------------------------------------------------------------
 
     def pack(self, seq: int, sysid: int, compid: int, *declared) -> bytes:
         """The frame of the message whose fields, in declared order, are ``declared``."""
-        wire: list = [None] * len(declared)
-        for i, value in enumerate(declared):
-            wire[self._wire_of_declared[i]] = value
-        if self._has_arrays:
-            flat: list = []
-            for value, n in zip(wire, self._wire_arrays):
-                if n:
-                    flat.extend(value)
-                else:
-                    flat.append(value)
-            payload = self._struct.pack(*flat)
-        else:
-            payload = self._struct.pack(*wire)
-        return self.frame(seq, sysid, compid, payload)
+        return self.frame(seq, sysid, compid, self._pack_payload(*declared))
 
     def frame(self, seq: int, sysid: int, compid: int, payload: bytes) -> bytes:
-        n = len(payload)
-        while n > 1 and payload[n - 1] == 0:
-            n -= 1
+        body = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 truncation, one byte kept
         msgid = self.msgid
-        buf = _HEADER.pack(MARKER_V2, n, 0, 0, seq & 0xFF, sysid, compid, msgid & 0xFFFF, msgid >> 16) + payload[:n]
+        buf = _HEADER.pack(MARKER_V2, len(body), 0, 0, seq & 0xFF, sysid, compid, msgid & 0xFFFF, msgid >> 16) + body
         return buf + _CRC.pack(crc16(buf[1:] + self._crc_tail))
 
     # -- unpacking --------------------------------------------------------------------------------
@@ -117,9 +129,7 @@ class Codec:
         if values is None:
             return None
         out = FastMessage(self.msgid, self.name, frame[4], frame[5], frame[6])
-        fields = out.__dict__
-        for name, start, count in self._slices:
-            fields[name] = list(values[start:start + count]) if count else values[start]
+        self._fill(out.__dict__, values)
         return out
 
 
@@ -150,5 +160,10 @@ HIL_SENSOR = Codec(mavlink.MAVLink_hil_sensor_message)
 ODOMETRY = Codec(mavlink.MAVLink_odometry_message)
 HIL_STATE_QUATERNION = Codec(mavlink.MAVLink_hil_state_quaternion_message)
 HIL_ACTUATOR_CONTROLS = Codec(mavlink.MAVLink_hil_actuator_controls_message)
+#: The daemon's 50 Hz telemetry, packed (not decoded) the same way.
+ATTITUDE = Codec(mavlink.MAVLink_attitude_message)
+ATTITUDE_QUATERNION = Codec(mavlink.MAVLink_attitude_quaternion_message)
+LOCAL_POSITION_NED = Codec(mavlink.MAVLink_local_position_ned_message)
+TELEMETRY = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
 #: The codecs by message id: what the simulator link decodes without pymavlink's parser.
 BY_ID = {c.msgid: c for c in (HIL_SENSOR, ODOMETRY, HIL_STATE_QUATERNION, HIL_ACTUATOR_CONTROLS)}

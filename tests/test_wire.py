@@ -27,6 +27,11 @@ def _cases(rng: random.Random):
         rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31), rng.randrange(-2**15, 2**15),
         rng.randrange(-2**15, 2**15), rng.randrange(-2**15, 2**15), rng.randrange(2**16), rng.randrange(2**16),
         rng.randrange(-2**15, 2**15), rng.randrange(-2**15, 2**15), rng.randrange(-2**15, 2**15))
+    # the daemon's 50 Hz telemetry (packed by the codecs, decoded by the ground station's pymavlink)
+    yield "attitude", wire.ATTITUDE, (rng.randrange(2**32), *[f() for _ in range(6)])
+    yield "attitude_quaternion", wire.ATTITUDE_QUATERNION, (rng.randrange(2**32), *[f() for _ in range(7)], [0.0] * 4)
+    yield "local_position_ned", wire.LOCAL_POSITION_NED, (rng.randrange(2**32), *[f() for _ in range(6)])
+    yield "attitude", wire.ATTITUDE, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # all zeros: one payload byte is kept
     # trailing zeros: MAVLink 2 truncates the payload
     yield "hil_actuator_controls", wire.HIL_ACTUATOR_CONTROLS, (rng.randrange(2**40), [f() for _ in range(4)] + [0.0] * 12,
                                                                0, 0)
@@ -71,7 +76,7 @@ def test_a_frame_of_another_type_is_not_taken():
     assert wire.ODOMETRY.unpack(frame) is None
 
 
-@pytest.mark.parametrize("codec", list(wire.BY_ID.values()))
+@pytest.mark.parametrize("codec", [*wire.BY_ID.values(), *wire.TELEMETRY])
 def test_codec_tables_come_from_pymavlink(codec):
     cls = mavlink.mavlink_map[codec.msgid]
     assert (codec.name, codec.crc_extra, codec.payload_len) == (cls.msgname, cls.crc_extra, cls.unpacker.size)

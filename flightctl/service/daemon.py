@@ -43,11 +43,12 @@ from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
 from flightctl.types import AttitudeTarget, VehicleState  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
 from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
-from sim_bridge import wire  # noqa: E402
+from sim_bridge import eventloop, wire  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
 _ZERO_CONTROLS = (0.0,) * 16
+_ZERO_OFFSET_Q = (0.0,) * 4
 #: The simulator's sensor and ground-truth messages: the controllers fly on ODOMETRY (float
 #: local state) and the rest is dropped without decoding it.
 SIM_IGNORED_IDS = frozenset({107, 115})
@@ -158,6 +159,51 @@ class Link(asyncio.DatagramProtocol):
             log.datagram(self.daemon.log_time_ns(), "out", self.name, f"{self.remote[0]}:{self.remote[1]}", data)
 
 
+class WireMessage:
+    """A message packed by a :mod:`sim_bridge.wire` codec (one ``struct`` call): the part of a
+    pymavlink message :meth:`Link.send` uses, ``pack(mav)`` with the link's sequence and ids."""
+
+    __slots__ = ("codec", "fields")
+
+    def __init__(self, codec: wire.Codec, *fields) -> None:
+        self.codec = codec
+        self.fields = fields
+
+    def pack(self, mav) -> bytes:
+        return self.codec.pack(mav.seq, mav.srcSystem, mav.srcComponent, *self.fields)
+
+
+class SimLink(asyncio.Protocol):
+    """The TCP link to the simulator. A protocol, not a stream: its bytes are handled in the
+    event loop's read callback, with no reader task to wake (two fewer loop turns per
+    lockstep exchange)."""
+
+    def __init__(self, daemon: Daemon, reconnected: bool) -> None:
+        self.daemon = daemon
+        self.reconnected = reconnected
+        self.frames = FrameReader(skip_ids=SIM_IGNORED_IDS)
+        self.closed: asyncio.Future = asyncio.get_running_loop().create_future()
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+        self.daemon.on_sim_connected(transport, self.reconnected)
+
+    def data_received(self, data: bytes) -> None:
+        try:
+            self.daemon.on_sim_data(self.frames, data)
+        except (ConnectionError, OSError):
+            self.close()
+
+    def connection_lost(self, exc) -> None:  # type: ignore[override]
+        if not self.closed.done():
+            self.closed.set_result(None)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
 class Daemon:
     def __init__(self, setup: Setup, options: ServeOptions) -> None:
         self.setup = setup
@@ -180,7 +226,7 @@ class Daemon:
         self._last_tick_index: int | None = None
         self.controls = [0.0] * 16
         self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
-        self._sim_writer: asyncio.StreamWriter | None = None
+        self._sim_writer: asyncio.Transport | None = None
         self.stopping = asyncio.Event()
         self.sim_steps = 0
         self.bad_sim_frames = 0
@@ -222,15 +268,17 @@ class Daemon:
         # (+250 us: a quarter of a 1 kHz step of tolerance, so a clock a microsecond short of
         # a grid point still ticks there)
         tick_index = math.floor((self.boot_us + 250) * self._attitude_hz * 1e-6)
-        if tick_index != self._last_tick_index:
+        ticked = tick_index != self._last_tick_index
+        if ticked:
             self._last_tick_index = tick_index
             t0 = time.perf_counter()
             self.control_tick(state)
             compute_s = time.perf_counter() - t0
+        self.send_actuators()  # first: the simulator steps on while the bookkeeping below runs
+        if ticked:
             self.attitude_stats.record(self.now_s, self.now_s, compute_s)
             if self.log is not None:
                 self.log_tick(state, compute_s, 0.0)
-        self.send_actuators()
         self.telemetry()
 
     def on_realtime_tick(self, deadline_s: float) -> None:
@@ -300,11 +348,13 @@ class Daemon:
     async def sim_link(self) -> None:
         """Connect to the simulator, reconnecting whenever the link drops (a restarted
         simulator starts its clock again; the vehicle clock carries on from where it was)."""
+        loop = asyncio.get_running_loop()
         warned = False
         connections = 0
         while not self.stopping.is_set():
             try:
-                reader, writer = await asyncio.open_connection(self.options.sim_host, self.options.sim_port)
+                _, link = await loop.create_connection(
+                    lambda: SimLink(self, reconnected=connections > 0), self.options.sim_host, self.options.sim_port)
             except OSError:
                 if not warned:
                     print(f"flightctl: waiting for the simulator on {self.options.sim_host}:{self.options.sim_port}",
@@ -312,36 +362,9 @@ class Daemon:
                     warned = True
                 await asyncio.sleep(0.2)
                 continue
-            sock = writer.get_extra_info("socket")
-            if sock is not None:
-                import socket
-
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._sim_writer = writer
-            if connections:
-                self._clock = (self.now_s + 1.0 / self.setup.params.rates.physics_hz, None)
-            self.commander.on_sim_link_up(reconnected=connections > 0)
             connections += 1
-            hb = self.sim_mav.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 0, 0, MAV_STATE_STANDBY)
-            data = hb.pack(self.sim_mav)
-            writer.write(data)
-            if self.log is not None:
-                self.log.datagram(self.log_time_ns(), "out", "sim", "", data)
-            print(f"flightctl: simulator connected on {self.options.sim_host}:{self.options.sim_port}", flush=True)
-            frames = FrameReader(skip_ids=SIM_IGNORED_IDS)
             try:
-                while True:
-                    data = await reader.read(65536)
-                    if not data:
-                        break
-                    if self.log is not None:
-                        self.log.datagram(self.log_time_ns(), "in", "sim", "", data)
-                    for msg in frames.feed(data):
-                        if msg.get_msgId() == 331:
-                            self.on_odometry(msg)
-                    self.bad_sim_frames = frames.bad
-            except (ConnectionError, OSError):
-                pass
+                await link.closed
             finally:
                 self._sim_writer = None
                 self.state = None  # no stale state in telemetry; home is set again on reconnect
@@ -352,9 +375,36 @@ class Daemon:
                     self.commander.changed = False
                     self.send_heartbeat()
                 self.flush_events()
-                writer.close()
+                link.close()
             print("flightctl: simulator link lost; reconnecting", file=sys.stderr, flush=True)
             warned = False
+
+    def on_sim_connected(self, transport: asyncio.Transport, reconnected: bool) -> None:
+        """The simulator link is up (called from :meth:`SimLink.connection_made`, before any data)."""
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            import socket
+
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sim_writer = transport
+        if reconnected:
+            self._clock = (self.now_s + 1.0 / self.setup.params.rates.physics_hz, None)
+        self.commander.on_sim_link_up(reconnected=reconnected)
+        hb = self.sim_mav.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 0, 0, MAV_STATE_STANDBY)
+        data = hb.pack(self.sim_mav)
+        transport.write(data)
+        if self.log is not None:
+            self.log.datagram(self.log_time_ns(), "out", "sim", "", data)
+        print(f"flightctl: simulator connected on {self.options.sim_host}:{self.options.sim_port}", flush=True)
+
+    def on_sim_data(self, frames: FrameReader, data: bytes) -> None:
+        """Bytes from the simulator: each ODOMETRY is a sensor step (:meth:`on_odometry`)."""
+        if self.log is not None:
+            self.log.datagram(self.log_time_ns(), "in", "sim", "", data)
+        for msg in frames.feed(data):
+            if msg.get_msgId() == 331:
+                self.on_odometry(msg)
+        self.bad_sim_frames = frames.bad
 
     # -- ground-station messages ----------------------------------------------------------------
 
@@ -455,8 +505,12 @@ class Daemon:
     # -- telemetry ---------------------------------------------------------------------------------
 
     def broadcast(self, build) -> None:
+        """Build the message(s) once and send them on every link (a message is packed with
+        each link's own sequence and ids as it is sent)."""
+        if not self.links:
+            return
+        built = build(self.links[0].mav)
         for link in self.links:
-            built = build(link.mav)
             for msg in built if isinstance(built, list) else (built,):
                 link.send(msg)
 
@@ -484,15 +538,18 @@ class Daemon:
 
     def telemetry(self) -> None:
         now = self.now_s
+        builders = None
         for mid, stream in self.streams.items():
             interval, last = stream
             if now - last >= interval - 1e-9:
                 stream[1] = now
-                self.send_message(mid)
+                if builders is None:  # only when a stream is due (most sensor steps send nothing)
+                    builders = self._builders()
+                self.send_message(mid, builders=builders)
 
-    def send_message(self, mid: int, link: Link | None = None) -> bool:
+    def send_message(self, mid: int, link: Link | None = None, builders=None) -> bool:
         """Send message ``mid`` now (to one link or all); False if it is not one we send."""
-        build = self._builders().get(mid)
+        build = (builders or self._builders()).get(mid)
         if build is None:
             return False
         if mid != 0 and mid != 148 and self.state is None:
@@ -519,17 +576,19 @@ class Daemon:
             present = SENSORS_PRESENT | PREARM_CHECK
             return m.sys_status_encode(present, present, health, 0, 4200, -1, -1, 0, 0, 0, 0, 0, 0)
 
+        # The 50 Hz streams are packed by sim_bridge.wire's codecs (byte-identical to
+        # pymavlink's, a tenth of the cost: tests/test_wire.py).
         def attitude(m):
             q, (roll, pitch, yaw), (p, qr, r) = edge.attitude_ned(s)
-            return m.attitude_encode(t_ms, roll, pitch, yaw, p, qr, r)
+            return WireMessage(wire.ATTITUDE, t_ms, roll, pitch, yaw, p, qr, r)
 
         def attitude_quaternion(m):
             q, _, (p, qr, r) = edge.attitude_ned(s)
-            return m.attitude_quaternion_encode(t_ms, q[0], q[1], q[2], q[3], p, qr, r, [0.0] * 4)
+            return WireMessage(wire.ATTITUDE_QUATERNION, t_ms, q[0], q[1], q[2], q[3], p, qr, r, _ZERO_OFFSET_Q)
 
         def local_position(m):
             (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
-            return m.local_position_ned_encode(t_ms, x, y, z, vx, vy, vz)
+            return WireMessage(wire.LOCAL_POSITION_NED, t_ms, x, y, z, vx, vy, vz)
 
         def global_position(m):
             (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
@@ -665,7 +724,7 @@ class Daemon:
 def serve(setup: Setup, options: ServeOptions) -> int:
     daemon = Daemon(setup, options)
     try:
-        asyncio.run(daemon.run())
+        eventloop.run(daemon.run())
     except KeyboardInterrupt:
         pass
     finally:

@@ -46,24 +46,25 @@ class LoopStats:
         self.misses += count
 
     @staticmethod
-    def _percentile(values, q: float) -> float:
-        if not values:
+    def _percentile(ordered, q: float) -> float:
+        """The ``q`` quantile of the already sorted ``ordered`` (NaN if empty)."""
+        if not ordered:
             return math.nan
-        ordered = sorted(values)
         return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))]
 
     def summary(self) -> dict[str, float]:
         total = self.ticks + self.misses
+        late, compute = sorted(self.lateness_s), sorted(self.compute_s)  # once each (the window is 5000 long)
         return {
             "ticks": float(self.ticks),
             "misses": float(self.misses),
             "miss_fraction": self.misses / total if total else 0.0,
             "period_mean_us": (sum(self.periods_s) / len(self.periods_s) * 1e6) if self.periods_s else math.nan,
-            "lateness_p50_us": self._percentile(self.lateness_s, 0.5) * 1e6,
-            "lateness_p99_us": self._percentile(self.lateness_s, 0.99) * 1e6,
-            "lateness_max_us": (max(self.lateness_s) * 1e6) if self.lateness_s else math.nan,
-            "compute_p50_us": self._percentile(self.compute_s, 0.5) * 1e6,
-            "compute_p99_us": self._percentile(self.compute_s, 0.99) * 1e6,
+            "lateness_p50_us": self._percentile(late, 0.5) * 1e6,
+            "lateness_p99_us": self._percentile(late, 0.99) * 1e6,
+            "lateness_max_us": (late[-1] * 1e6) if late else math.nan,
+            "compute_p50_us": self._percentile(compute, 0.5) * 1e6,
+            "compute_p99_us": self._percentile(compute, 0.99) * 1e6,
         }
 
     def line(self) -> str:
