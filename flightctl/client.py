@@ -163,8 +163,12 @@ class Client:
     def fly_for(self, sim_s: float, send_setpoint=None, timeout_s: float = 60.0) -> None:
         """Run until ``sim_s`` more seconds of vehicle time pass, re-sending the setpoint on
         every telemetry message (50 Hz of sim time), as an offboard script does."""
-        end_ms = self.sim_ms + sim_s * 1000.0
         deadline = time.monotonic() + timeout_s
+        while self.sim_ms == 0:  # the vehicle's time is not known yet: count from when it is
+            if time.monotonic() > deadline:
+                raise TimeoutError("no telemetry from the vehicle")
+            self.poll()
+        end_ms = self.sim_ms + sim_s * 1000.0
         while self.sim_ms < end_ms:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"sim time stuck at {self.sim_ms} ms")

@@ -390,3 +390,16 @@ def test_a_malformed_datagram_does_not_swallow_the_next_ones(tmp_path):
     logged = [m for _, m in read_log(path, topics=("/mavlink",)).messages["/mavlink"]]
     assert [m["name"] for m in logged] == ["BAD_DATA", "HEARTBEAT", "HEARTBEAT", "BAD_DATA"]
     assert all(m["fields"]["type"] == 6 for m in logged if m["name"] == "HEARTBEAT")
+
+
+def test_a_log_file_that_cannot_be_created_is_a_clear_error_at_start(tmp_path):
+    """The writer process reports whether it created the file; the daemon refuses to start
+    with a message naming the file and the reason (it used to fly on with a dead writer and
+    say 'writer process gone' at the end)."""
+    from flightctl.log.process import FlightLog, LogOpenError
+
+    (tmp_path / "taken.mcap").mkdir()  # a directory where the file should go
+    with pytest.raises(LogOpenError, match=r"taken\.mcap: Is a directory \(use --log-dir DIR or --no-log\)"):
+        FlightLog(tmp_path / "taken.mcap")
+    log = FlightLog(tmp_path / "fine.mcap")
+    assert log.close()["written"] >= 1

@@ -50,6 +50,10 @@ LOCKSTEP_QUEUE_LIMIT = 300
 LOCKSTEP_SOCKET_BUFFER_BYTES = 224 * 1024
 
 
+class LogOpenError(OSError):
+    """The flight log file could not be created (the message says which and why)."""
+
+
 class FlightLog:
     """The daemon's handle on the writer process (see the module docstring)."""
 
@@ -86,6 +90,7 @@ class FlightLog:
         start = {"path": str(self.path), "metadata": metadata or {}, "write_delay_s": write_delay_s,
                  "queue_limit": queue_limit, "backpressure": backpressure_s > 0.0}
         parent.sendall(pickle.dumps(("start", start)))
+        self._await_started(parent)
         parent.setblocking(False)
         self._batch: list[tuple] = []
         self._ticks = 0
@@ -96,6 +101,27 @@ class FlightLog:
         self.dropped: dict[str, int] = dict.fromkeys(KINDS, 0)  # dropped here (the writer counts its own)
         self.error: str | None = None
         self._closed = False
+
+    def _await_started(self, sock: socket.socket, timeout_s: float = 30.0) -> None:
+        """The writer says whether it could create the file; raise :class:`LogOpenError` if not."""
+        sock.settimeout(timeout_s)
+        try:
+            reply = sock.recv(MAX_MESSAGE_BYTES)
+        except OSError as exc:
+            reply, why = b"", str(exc)
+        else:
+            why = "the writer process exited"
+        if reply:
+            kind, detail = pickle.loads(reply)
+            if kind == "started":
+                return
+            why = detail
+        sock.close()
+        try:
+            self._proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+        raise LogOpenError(f"cannot write the flight log {self.path}: {why} (use --log-dir DIR or --no-log)")
 
     # -- the hot path -------------------------------------------------------------------------------
 
@@ -205,7 +231,12 @@ def _serve(sock: socket.socket) -> int:
         return 2
     if not start.get("backpressure"):
         _background_priority()
-    writer = LogWriter(start["path"], start["metadata"], write_delay_s=start["write_delay_s"])
+    try:
+        writer = LogWriter(start["path"], start["metadata"], write_delay_s=start["write_delay_s"])
+    except OSError as exc:
+        sock.sendall(pickle.dumps(("failed", exc.strerror or str(exc))))
+        return 1
+    sock.sendall(pickle.dumps(("started", None)))
     queue: collections.deque = collections.deque()
     limit = int(start["queue_limit"])
     backpressure = bool(start.get("backpressure"))
