@@ -97,7 +97,10 @@ def test_command_acks(stack):
     assert api.command(512, 242).result == 0
     assert api.last.get("HOME_POSITION") or api.wait("HOME_POSITION", 5.0)
     assert api.command(512, 148).result == 0  # the reply comes before the ACK
-    assert api.last.get("AUTOPILOT_VERSION") or api.wait("AUTOPILOT_VERSION", 5.0)
+    version = api.last.get("AUTOPILOT_VERSION") or api.wait("AUTOPILOT_VERSION", 5.0)
+    # what is served, no more: bytewise INT32 params, MAVLink 2, COMMAND_INT, local and attitude
+    # setpoints; no missions, no global setpoints, no FTP (it is only refused)
+    assert version.capabilities == 0x2 | 0x8 | 0x10 | 0x40 | 0x80 | 0x2000
     assert api.command(512, 9999).result == 3
     # SET_MESSAGE_INTERVAL: ATTITUDE at 10 Hz of sim time
     assert api.command(511, 30, 100000).result == 0

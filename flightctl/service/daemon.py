@@ -60,6 +60,16 @@ CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
 # AHRS, pre-arm check. The position source bit keeps MAVSDK's "local position ok" steady.
 SENSORS_PRESENT = 0x1 | 0x2 | 0x4 | 0x8 | 0x80 | 0x8000 | 0x200000
 PREARM_CHECK = 0x10000000
+#: AUTOPILOT_VERSION.capabilities: what is served, no more (no missions, no global setpoints,
+#: no MAVLink FTP: ftp.py only refuses). INT32 parameters travel bytewise, as PX4's do.
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
 
 #: Default telemetry streams: message id -> interval (s). SET_MESSAGE_INTERVAL changes them.
 DEFAULT_STREAMS = {
@@ -89,6 +99,7 @@ class ServeOptions:
     gcs_local_port: int = 18570
     gcs_remote: tuple[str, int] = ("127.0.0.1", 14550)
     lockstep: bool = True
+    rt_priority: int = 0  # real time: SCHED_FIFO priority of the daemon's threads (0: the normal scheduler)
     service: ServiceParams = field(default_factory=ServiceParams)
     log_dir: str | None = "logs"  # one MCAP flight log per run in here; None: no log
     log_write_delay_s: float = 0.0  # emulate a slow disk (tests, benchmarks)
@@ -623,7 +634,7 @@ class Daemon:
 
         def autopilot_version(m):
             return m.autopilot_version_encode(
-                0x1 | 0x2 | 0x4 | 0x80 | 0x100 | 0x400 | 0x8000, 0x01000000, 0, 0, 0,
+                CAPABILITIES, 0x01000000, 0, 0, 0,
                 [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18,
             )
 
@@ -692,6 +703,8 @@ class Daemon:
         beat = asyncio.create_task(self.wall_heartbeat())
         if not o.lockstep:
             sys.setswitchinterval(0.0002)  # the ticker thread's handoff should not wait 5 ms for the GIL
+            if o.rt_priority:
+                set_realtime_priority(o.rt_priority)  # before the ticker thread starts: it inherits it
             self._ticker = PreciseTicker(1.0 / self.attitude_stats.period_s, loop, self.on_realtime_tick,
                                          self.attitude_stats)
             self._ticker.start()
@@ -719,6 +732,26 @@ class Daemon:
             beat += 1
             if beat % 10 == 0 and self._sim_writer is None:
                 self.send_heartbeat()
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for the calling thread (and the threads it starts after).
+
+    What bounds the real-time loop's lateness tail on a shared machine is the scheduler, not
+    the tick: with both cores loaded, the ticker alone (an empty tick) measured p99 2-77 ms
+    and hundreds of missed ticks in 10 s at the normal priority, and p99 84-187 us with none
+    missed at SCHED_FIFO 10 (``benchmarks/bench_realtime.py``). The kernel's real-time
+    throttling (95 % of each second by default) still bounds what a runaway loop can take.
+    The log writer sets itself SCHED_IDLE, as before. Returns False (and says so) if the
+    system refuses."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        print(f"flightctl: --rt-priority {priority} refused ({exc}); running at the normal priority",
+              file=sys.stderr, flush=True)
+        return False
+    print(f"flightctl: real-time loop at SCHED_FIFO priority {priority}", flush=True)
+    return True
 
 
 def serve(setup: Setup, options: ServeOptions) -> int:
