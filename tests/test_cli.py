@@ -280,3 +280,18 @@ def test_console_script_bad_input_subprocess():
     assert "Traceback" not in proc.stderr
     assert "mass_kg" in proc.stderr and "must be > 0" in proc.stderr
     assert proc.stdout == ""
+
+
+@pytest.mark.parametrize(
+    "argv,fragments",
+    [
+        (["--sim", "localhost:0"], ["--sim", "a remote port must be 1-65535"]),
+        (["--gcs-remote", "127.0.0.1:70000"], ["--gcs-remote", "must be 0-65535"]),
+        (["--api-remote", "14540"], ["--api-remote", "expected HOST:PORT"]),
+        (["--api-port", "x"], ["--api-port", "not a port number"]),
+    ],
+    ids=["remote-port-zero", "port-too-big", "no-host", "port-word"],
+)
+def test_bad_serve_addresses_are_argparse_errors(capsys, argv, fragments):
+    code, _out, err = run(capsys, "serve", *argv)
+    assert_clean_failure(code, err, "usage:", "error:", *fragments)
