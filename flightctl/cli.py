@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--gcs-remote", type=host_port, default="127.0.0.1:14550", metavar="HOST:PORT")
     serve.add_argument("--no-lockstep", dest="lockstep", action="store_false",
                        help="the simulator runs in real time (clears the lockstep flag it is sent)")
+    serve.add_argument("--rt-priority", type=_rt_priority, default=0, metavar="N",
+                       help="real time only: run the daemon SCHED_FIFO at priority N (1-99; needs root or "
+                       "CAP_SYS_NICE), so other work on the machine cannot delay its ticks; 0 (default): not")
     serve.add_argument("--takeoff-alt", type=positive_float, default=None, metavar="M",
                        help="MIS_TAKEOFF_ALT (m; default: the gains file's service: key, else 1)")
     serve.add_argument("--offboard-loss-timeout", type=positive_float, default=None, metavar="S",
@@ -197,6 +200,16 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rt_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"must be 0-99 (got {value}; 0 leaves the normal scheduler)")
+    return value
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from flightctl.flight import load_setup
     from flightctl.service.commander import ServiceParams
@@ -218,6 +231,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         gcs_local_port=args.gcs_port,
         gcs_remote=args.gcs_remote,
         lockstep=args.lockstep,
+        rt_priority=args.rt_priority,
         log_dir=args.log_dir if args.log else None,
         log_write_delay_s=max(args.log_write_delay, 0.0),
         log_queue_limit=max(args.log_queue_limit, 1),
