@@ -31,6 +31,7 @@ class DemoResult(FlightArrays):
     """Histories from telemetry, in the internal frame (ENU), for the figures and metrics."""
 
     wall_s: float = 0.0
+    helix_start_ms: float = float("nan")  # the vehicle time (time_boot_ms) helix time 0 was flown at
 
     @property
     def rmse_m(self) -> float:
@@ -108,6 +109,7 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
         ref_velocity_m_s=np.array([r[4] for r in rows]),
         rotor_speed_cmd_rad_s=np.array([r[5] for r in rows]),
         wall_s=time.monotonic() - wall0,
+        helix_start_ms=t0_ms,
     )
 
 
