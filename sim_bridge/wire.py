@@ -133,6 +133,18 @@ class Codec:
         return out
 
 
+    def fields(self, frame: bytes | bytearray | memoryview) -> dict | None:
+        """The message's fields by name in declared order, arrays as lists: what pymavlink's
+        ``to_dict()`` gives for a message with no text fields, less ``mavpackettype``;
+        ``None`` if the frame's header or CRC is wrong."""
+        values = self.unpack_flat(frame)
+        if values is None:
+            return None
+        by_name: dict = {}
+        self._fill(by_name, values)
+        return {name: by_name[name] for name in self._declared_names}
+
+
 class FastMessage(SimpleNamespace):
     """A decoded hot message: its fields as attributes and the part of pymavlink's message
     interface the links use (``get_msgId``, ``get_type``, ``get_srcSystem``, ...)."""

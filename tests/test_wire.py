@@ -80,3 +80,20 @@ def test_a_frame_of_another_type_is_not_taken():
 def test_codec_tables_come_from_pymavlink(codec):
     cls = mavlink.mavlink_map[codec.msgid]
     assert (codec.name, codec.crc_extra, codec.payload_len) == (cls.msgname, cls.crc_extra, cls.unpacker.size)
+
+
+def test_the_log_decodes_telemetry_frames_as_pymavlink_does():
+    from flightctl.log.records import decoded_fields
+
+    rng = random.Random(3)
+    for name, codec, args in _cases(rng):
+        if codec not in wire.TELEMETRY:
+            continue
+        frame = codec.pack(rng.randrange(256), 1, 1, *args)
+        reference = mavlink.MAVLink(None).decode(bytearray(frame)).to_dict()
+        reference.pop("mavpackettype")
+        ours = decoded_fields(mavlink.MAVLink(None), frame)
+        assert list(ours) == list(reference) and ours == reference, name  # same keys, same order, same values
+        broken = bytearray(frame)
+        broken[-1] ^= 0xFF  # CRC: neither decodes it
+        assert decoded_fields(mavlink.MAVLink(None), bytes(broken)) is None

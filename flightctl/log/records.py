@@ -20,6 +20,7 @@ except ImportError:  # pragma: no cover - a dependency; json is the fallback
 
 from flightctl.log.schemas import BODY_FRAME, WORLD_FRAME, log_level
 from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
+from sim_bridge import wire
 
 _MARKER_V2, _MARKER_V1 = 0xFD, 0xFE
 
@@ -244,8 +245,20 @@ def message_name(msgid: int) -> str:
     return cls.msgname if cls is not None else ("BAD_DATA" if msgid < 0 else f"UNKNOWN_{msgid}")
 
 
+#: The daemon's 50 Hz telemetry: decoded by sim_bridge.wire's codecs (one struct call, CRC
+#: checked, the same dict as pymavlink's: tests/test_wire.py) rather than pymavlink's parser,
+#: which took a tenth of the writer's time for these frames alone.
+_FIELD_CODECS = {codec.msgid: codec for codec in wire.TELEMETRY}
+
+
 def decoded_fields(decoder, frame: bytes) -> dict | None:
     """The frame's fields by pymavlink (CRC-checked), or None if it does not decode."""
+    if len(frame) > 12 and frame[0] == _MARKER_V2 and frame[2] == 0:
+        codec = _FIELD_CODECS.get(frame[7] | frame[8] << 8 | frame[9] << 16)
+        if codec is not None:
+            fields = codec.fields(frame)
+            if fields is not None:
+                return fields
     try:
         msgs = decoder.parse_buffer(frame) or []
     except Exception:  # noqa: BLE001 - the log records bad bytes, it never fails on them
