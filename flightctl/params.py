@@ -17,6 +17,8 @@ from flightctl.controllers.feedback_linearization import FeedbackLinearizationSe
 from flightctl.controllers.geometric import GeometricGains
 from flightctl.controllers.luukkonen import LuukkonenGains
 from flightctl.controllers.mpc import MPCSettings
+from flightctl.controllers.nmpc import SOLVERS as NMPC_SOLVERS
+from flightctl.controllers.nmpc import NMPCSettings
 from flightctl.controllers.pd import AttitudeGains, PositionGains
 from sim_bridge.airframe import PARAMS_DIR
 from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
@@ -71,6 +73,7 @@ class FlightParams:
     feedback_linearization: FeedbackLinearizationSettings
     se3: GeometricGains
     mpc: MPCSettings
+    nmpc: NMPCSettings
     source: str
 
 
@@ -131,6 +134,7 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
     g.finish()
 
     mpc = _mpc_settings(s.section("mpc"), attitude)
+    nmpc = _nmpc_settings(s.section("nmpc"), attitude)
 
     lq = s.section("lqr")
     q_diag = lq.vector("q_diag", 12)
@@ -160,6 +164,7 @@ def flight_params_from_mapping(data: dict, source: str) -> FlightParams:
         feedback_linearization=feedback_linearization,
         se3=se3,
         mpc=mpc,
+        nmpc=nmpc,
         source=source,
     )
 
@@ -188,6 +193,34 @@ def _mpc_settings(mp: Section, attitude_hz: float) -> MPCSettings:
         eps_abs=mp.number("eps_abs", gt=0.0),
         eps_rel=mp.number("eps_rel", ge=0.0),
         unconstrained_shortcut=mp.boolean("unconstrained_shortcut"),
+    )
+    mp.finish()
+    return settings
+
+
+def _nmpc_settings(mp: Section, attitude_hz: float) -> NMPCSettings:
+    """The ``nmpc:`` section (flightctl.controllers.nmpc): as ``mpc:``, plus the integrator
+    substeps and the solver (a CasADi nlpsol plugin)."""
+    rate = mp.number("rate_hz", gt=0.0)
+    _check_divides(mp, "rate_hz", rate, attitude_hz, "rates_hz.attitude")
+    state_weights = mp.vector("state_weights", 12)
+    _check_definite(mp, "state_weights", state_weights, strict=False)
+    rotor_weight = mp.number("rotor_thrust_weight")
+    if not rotor_weight > 0.0:
+        raise mp.error("rotor_thrust_weight", f"R must be positive definite (got {rotor_weight:g})")
+    solver = mp.raw("solver")
+    if solver not in NMPC_SOLVERS:
+        raise mp.error("solver", f"must be one of {', '.join(NMPC_SOLVERS)} (got {solver!r})")
+    settings = NMPCSettings(
+        rate_hz=rate,
+        horizon_steps=mp.integer("horizon_steps", ge=1),
+        rk4_substeps=mp.integer("rk4_substeps", ge=1),
+        state_weights=state_weights,
+        rotor_thrust_weight=rotor_weight,
+        solver=solver,
+        max_iterations=mp.integer("max_iterations", ge=1),
+        tolerance=mp.number("tolerance", gt=0.0),
+        solve_time_budget_s=mp.number("solve_time_budget_s", gt=0.0),
     )
     mp.finish()
     return settings

@@ -83,3 +83,16 @@ mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2
   eps_abs: 1.0e-4                   # OSQP tolerances (Stellato et al. 2020; OSQP's default is 1e-3)
   eps_rel: 1.0e-4
   unconstrained_shortcut: true      # the bound-free optimum (Riccati, exact) is the QP's when it keeps every rotor bound: OSQP solves only the replans where it does not (flightctl.controllers.mpc)
+
+nmpc:                  # nonlinear MPC, direct multiple shooting on the quaternion model (issue 5 item 2, the CasADi option), flightctl.controllers.nmpc
+  rate_hz: 50                       # solve rate and shooting interval dt = 1/rate (the LTV MPC's, issue 5: >= 50 Hz); must divide rates_hz.attitude
+  horizon_steps: 20                 # N: 0.4 s of preview, the LTV MPC's (issue 5: about 20)
+  rk4_substeps: 1                   # RK4 steps of the rigid body per 20 ms interval (the lag is exact): measured the same circle RMSE as 2 (7.53 mm) at half the solve time
+  # Q on position, attitude (rotation vector), velocity, body rate: the LTV MPC's Bryson weights
+  # (Bryson and Ho 1975), whose Euler-angle errors and rates are these to first order.
+  state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
+  rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, the LTV MPC's
+  solver: fatrop                    # CasADi's structure-exploiting interior point (Vanroye et al. 2023); ipopt also works, slower (README "nmpc")
+  max_iterations: 30                # solver iteration limit; measured at most N in flight (README "nmpc")
+  tolerance: 1.0e-6                 # the solver's convergence tolerance (Fatrop's and IPOPT's default is 1e-8; commands are in N, ~0.1 N)
+  solve_time_budget_s: 0.018        # a solve using more CPU time than this is late -> hover LQR until the next; below the 20 ms period

@@ -13,6 +13,7 @@ from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
 from flightctl.controllers.luukkonen import LuukkonenPD
 from flightctl.controllers.mpc import MPC
+from flightctl.controllers.nmpc import NMPC
 from flightctl.controllers.pd import CascadedPD
 from typing import TYPE_CHECKING
 
@@ -22,7 +23,7 @@ if TYPE_CHECKING:
     from flightctl.params import FlightParams
     from flightctl.trajectories import Trajectory
 
-CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "tvlqr", "mpc", "feedback-linearization")
+CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "tvlqr", "mpc", "nmpc", "feedback-linearization")
 #: Controllers that fly any setpoint (the service's, CTRL_SEL's); tvlqr designs its gains along
 #: one known trajectory. mpc flies a setpoint as a reference held over its horizon.
 SETPOINT_CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "mpc", "feedback-linearization")
@@ -76,6 +77,12 @@ def _make_bare(name: str, airframe: Airframe, params: "FlightParams", trajectory
         fallback = _make_bare("lqr", airframe, params, None)
         return MPC(airframe, params.mpc, fallback, trajectory=trajectory, attitude_rate_hz=rates.attitude_hz,
                    fallback_lag_time_constant_s=params.motor_lag_effective_time_constant_s)
+    if name == "nmpc":  # CasADi, an optional extra, is imported when one is built (a clear error without it)
+        if trajectory is None:
+            raise ValueError("nmpc plans along a known trajectory: fly it with flightctl fly or flightctl compare")
+        fallback = _make_bare("lqr", airframe, params, None)
+        return NMPC(airframe, params.nmpc, fallback, trajectory, attitude_rate_hz=rates.attitude_hz,
+                    fallback_lag_time_constant_s=params.motor_lag_effective_time_constant_s)
     if name == "se3":
         return GeometricSE3(airframe, params.se3, tilt_max_rad=params.tilt_max_rad)
     if name == "feedback-linearization":
