@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--airframe", default=str(DEFAULT_AIRFRAME_PATH), metavar="FILE")
     serve.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     serve.add_argument("--sim", default="127.0.0.1:4560", metavar="HOST:PORT", type=host_port)
+    serve.add_argument("--sim-timeout", type=positive_float, default=1.0, metavar="S",
+                       help="wall seconds a connected simulator may stay silent before it counts as lost (1)")
     serve.add_argument("--api-port", type=port, default=14580, help="local UDP port of the offboard API link")
     serve.add_argument("--api-remote", type=host_port, default="127.0.0.1:14540", metavar="HOST:PORT")
     serve.add_argument("--gcs-port", type=port, default=18570, help="local UDP port of the ground-station link")
@@ -226,6 +228,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         controller=args.controller or controller or "pd",
         sim_host=args.sim[0],
         sim_port=args.sim[1],
+        sim_timeout_s=args.sim_timeout,
         api_local_port=args.api_port,
         api_remote=args.api_remote,
         gcs_local_port=args.gcs_port,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import subprocess
 import time
 
@@ -422,6 +423,33 @@ def test_e2e_simulator_loss_disarms_and_a_restarted_simulator_flies_again(stack)
     take_off(api)  # the same daemon arms and flies on the new simulator
     assert abs(api.local_position().z + 1.0) < 0.02
     assert "simulator link lost; reconnecting" in "".join(procs.output["flightctl"])
+
+
+def test_e2e_a_hung_simulator_is_dropped_after_its_timeout_and_a_new_one_flies(stack):
+    """A simulator that keeps its socket open but sends nothing (SIGSTOP: hung) stops sim time
+    too, so the daemon times it on the wall clock (--sim-timeout, 1 s): after it, the link is
+    dropped and the simulator-loss failsafe runs; not before."""
+    api, procs = stack.api, stack.processes
+    take_off(api)
+    os.kill(procs.sim.pid, signal.SIGSTOP)
+    stopped = time.monotonic()
+    try:
+        api.wait("HEARTBEAT", 5.0, lambda m: m.get_srcSystem() == 1 and not m.base_mode & 128)
+        noticed_s = time.monotonic() - stopped
+        api.said("simulator link lost: motors off, disarmed")
+    finally:
+        procs.sim.kill()  # a stopped process still dies of SIGKILL
+        procs.sim.wait()
+    assert 1.0 <= noticed_s < 2.0  # the 1 s limit, checked every 0.1 s; the disarm goes out at once
+    assert "simulator silent for" in "".join(procs.output["flightctl"])
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
+    procs.sim = subprocess.Popen(procs.sim.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                 env=env)
+    _wait_line(procs.sim, procs.output["sim_bridge"], "listening", 20.0, False)
+    api.said("simulator link regained")
+    assert abs(api.wait("LOCAL_POSITION_NED", 10.0).z) < 0.05  # the new plant, on the ground
+    take_off(api)
+    assert abs(api.local_position().z + 1.0) < 0.02
 
 
 def test_e2e_geofence_clamps_setpoints_holds_at_the_boundary_then_lands(stack):

@@ -94,6 +94,7 @@ class ServeOptions:
     controller: str = "pd"
     sim_host: str = "127.0.0.1"
     sim_port: int = 4560
+    sim_timeout_s: float = 1.0  # wall seconds of silence after which a connected simulator counts as lost
     api_local_port: int = 14580
     api_remote: tuple[str, int] = ("127.0.0.1", 14540)
     gcs_local_port: int = 18570
@@ -195,9 +196,11 @@ class SimLink(asyncio.Protocol):
         self.frames = FrameReader(skip_ids=SIM_IGNORED_IDS)
         self.closed: asyncio.Future = asyncio.get_running_loop().create_future()
         self.transport: asyncio.Transport | None = None
+        self.last_data_s = time.monotonic()  # wall clock: a hung simulator stops sim time too
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
         self.transport = transport
+        self.last_data_s = time.monotonic()
         self.daemon.on_sim_connected(transport, self.reconnected)
 
     def data_received(self, data: bytes) -> None:
@@ -205,6 +208,10 @@ class SimLink(asyncio.Protocol):
             self.daemon.on_sim_data(self.frames, data)
         except (ConnectionError, OSError):
             self.close()
+        finally:
+            # stamped once handled: in lockstep our answer is out by now, so time the daemon
+            # spent blocked in here (a stalled log writer's backpressure) is not the simulator's
+            self.last_data_s = time.monotonic()
 
     def connection_lost(self, exc) -> None:  # type: ignore[override]
         if not self.closed.done():
@@ -375,7 +382,7 @@ class Daemon:
                 continue
             connections += 1
             try:
-                await link.closed
+                await self._watch_sim(link)
             finally:
                 self._sim_writer = None
                 self.state = None  # no stale state in telemetry; home is set again on reconnect
@@ -389,6 +396,26 @@ class Daemon:
                 link.close()
             print("flightctl: simulator link lost; reconnecting", file=sys.stderr, flush=True)
             warned = False
+
+    async def _watch_sim(self, link: SimLink) -> None:
+        """Until the link closes; a simulator that keeps its socket open but has sent nothing
+        for ``sim_timeout_s`` of wall time (hung, stopped) is dropped, which runs the
+        simulator-loss failsafe. In lockstep the simulator only waits for our answer to its
+        last message, and silence is counted from when that answer went out. A loop that was
+        itself busy for a while (uvloop runs due timers before the reads of the same turn)
+        gets one more short wait, so data already waiting is handled before the verdict."""
+        timeout_s = self.options.sim_timeout_s
+        while not link.closed.done():
+            await asyncio.wait([link.closed], timeout=min(0.1, timeout_s / 4))
+            if time.monotonic() - link.last_data_s > timeout_s and not link.closed.done():
+                await asyncio.sleep(0.01)  # let any waiting reads run first
+            silent_s = time.monotonic() - link.last_data_s
+            if not link.closed.done() and silent_s > timeout_s:
+                print(f"flightctl: simulator silent for {silent_s:.1f} s (limit {timeout_s:g} s): dropping its link",
+                      file=sys.stderr, flush=True)
+                if link.transport is not None:
+                    link.transport.abort()
+                await link.closed
 
     def on_sim_connected(self, transport: asyncio.Transport, reconnected: bool) -> None:
         """The simulator link is up (called from :meth:`SimLink.connection_made`, before any data)."""
