@@ -54,6 +54,7 @@ class Client:
         self.statustexts: list[str] = []
         self.acks: list[object] = []
         self._unread: list = []  # parsed, not yet returned by poll()
+        self._chunks: dict[int, dict[int, str]] = {}  # long STATUSTEXTs being reassembled, by id
 
     def close(self) -> None:
         self.sock.close()
@@ -84,11 +85,24 @@ class Client:
             if hasattr(msg, "time_boot_ms"):
                 self.sim_ms = max(self.sim_ms, msg.time_boot_ms)
             if kind == "STATUSTEXT":
-                self.statustexts.append(msg.text)
+                self._statustext(msg)
             if kind == "COMMAND_ACK":
                 self.acks.append(msg)
             out.append(msg)
         return out
+
+    def _statustext(self, msg) -> None:
+        """Collect a STATUSTEXT; chunks of a long one (MAVLink 2 ``id`` != 0) are joined, and
+        the text is complete at the chunk that is not full (the last one)."""
+        text_id = getattr(msg, "id", 0)
+        if not text_id:
+            self.statustexts.append(msg.text)
+            return
+        parts = self._chunks.setdefault(text_id, {})
+        parts[msg.chunk_seq] = msg.text
+        if len(msg.text.encode("utf-8")) < 50:
+            del self._chunks[text_id]
+            self.statustexts.append("".join(parts[k] for k in sorted(parts)))
 
     def wait(self, kind: str, timeout_s: float = 10.0, cond=lambda m: True):
         deadline = time.monotonic() + timeout_s
@@ -103,11 +117,14 @@ class Client:
     def said(self, needle: str, timeout_s: float = 10.0) -> str:
         """Wait for a STATUSTEXT containing ``needle`` (it may have come already, ahead of
         what was waited for before) and consume it; its text."""
-        for i, text in enumerate(self.statustexts):
-            if needle in text:
-                return self.statustexts.pop(i)
-        self.wait("STATUSTEXT", timeout_s, lambda m: needle in m.text)
-        return self.said(needle, 0.0)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for i, text in enumerate(self.statustexts):
+                if needle in text:
+                    return self.statustexts.pop(i)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no STATUSTEXT saying {needle!r} within {timeout_s} s; heard {self.statustexts[-5:]}")
+            self.poll()
 
     # -- sending ----------------------------------------------------------------------------
 

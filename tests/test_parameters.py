@@ -225,6 +225,15 @@ def _step_time(api, east_m: float, timeout_sim_s: float = 12.0) -> float:
     return math.inf
 
 
+def test_an_attitude_rate_the_sensor_steps_cannot_carry_is_refused(stack):
+    """Lockstep ticks on the simulator's sensor steps (500 Hz here): 1000 Hz divides the
+    physics rate but would tick at 500 Hz with controllers timed for 1 kHz, so it is refused."""
+    gcs = stack.gcs
+    echo = gcs.param_set("RATE_ATT_HZ", 1000)
+    assert param_value(echo) == 500
+    gcs.said("attitude rate 1000 Hz does not divide the 500 Hz sensor rate")
+
+
 def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
     api, gcs = stack.api, stack.gcs
     assert param_value(gcs.param_set("MIS_TAKEOFF_ALT", 1.5)) == 1.5

@@ -11,7 +11,7 @@ import random
 
 import pytest
 
-from flightctl.client import NAN
+from flightctl.client import NAN, param_value
 from flightctl.launch import start_stack
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -174,6 +174,22 @@ def test_attitude_setpoint_flies_attitude_and_thrust(stack):
     assert pos.z < z0 - 0.05  # 5 % above hover thrust climbs
     att = api.wait("ATTITUDE")
     assert abs(att.roll) < 0.02 and abs(att.pitch) < 0.02
+
+
+def test_arming_is_refused_when_the_attitude_rate_cannot_tick_on_the_sensor_steps():
+    """A simulator sending sensors at 250 Hz (every 4 ms) cannot carry the 500 Hz attitude
+    loop in lockstep (it would tick every 4 ms while the controllers assume 2 ms): said at
+    once, and arming is refused with the reason until the rates agree."""
+    s = start_stack(sim_args=("--sensor-rate", "250"))
+    try:
+        api = s.api
+        api.said("attitude rate 500 Hz does not divide the 250 Hz sensor rate")
+        assert api.command(ARM, 1).result == 2  # DENIED, with the reason
+        api.said("arming refused: attitude rate 500 Hz does not divide")
+        assert api.param_set("RATE_POS_HZ", 50) and param_value(api.param_set("RATE_ATT_HZ", 250)) == 250
+        take_off(api, 1.0)  # now it may arm and fly
+    finally:
+        s.stop()
 
 
 def helix_rmse_from_log(path, helix_start_ms: float, duration_s: float = 12.0) -> tuple[float, float]:

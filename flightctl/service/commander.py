@@ -130,6 +130,7 @@ class Commander:
     events: list[Event] = field(default_factory=list)
     changed: bool = False  # an arming or mode change since the last heartbeat
     sim_connected: bool = False
+    loop_rate_problem: str | None = None  # set by the daemon: the attitude rate cannot tick here
     _setpoint: _Setpoint | None = None
     _hold: Reference | None = None
     _mode_entered_s: float = 0.0
@@ -289,6 +290,8 @@ class Commander:
         """Why the vehicle may not arm now (``None`` when it may)."""
         if not self.sim_connected or self._state is None:
             return "no state estimate (simulator link down)"
+        if self.loop_rate_problem:
+            return self.loop_rate_problem
         if not self.landed:
             return "not landed"
         if self.mode is Mode.OFFBOARD and not self._setpoint_fresh():

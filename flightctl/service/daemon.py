@@ -86,6 +86,7 @@ DEFAULT_STREAMS = {
 }
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
+STATUSTEXT_MAX_BYTES = 199  # longer texts go out in 50-byte chunks (MAVLink 2 id/chunk_seq): 4 at most
 DATAGRAM_BYTES = 1200  # frames packed per UDP datagram in a burst: below any path MTU (MAVProxy batches FTP to 1200)
 
 
@@ -140,7 +141,7 @@ class Link(asyncio.DatagramProtocol):
                 self.daemon.on_gcs_message(self, msg)
             except Exception as exc:  # noqa: BLE001
                 self.bad_frames += 1
-                self.daemon.statustext(SEVERITY_WARNING, f"rejected {msg.get_type()}: {exc}"[:50], link=self)
+                self.daemon.statustext(SEVERITY_WARNING, f"rejected {msg.get_type()}: {exc}", link=self)
 
     def send(self, msg) -> None:
         if self.transport is not None:
@@ -242,6 +243,9 @@ class Daemon:
         self._clock: tuple[float, int | None] = (0.0, 0)  # now_s = offset + (sim us - base) * 1e-6
         self._attitude_hz = rates.attitude_hz
         self._last_tick_index: int | None = None
+        self._statustext_id = 0  # the last chunked STATUSTEXT's id
+        self._prev_sensor_usec: int | None = None  # lockstep: the last sensor step's time_usec
+        self._sensor_dt_us: int | None = None  # and the simulator's sensor period, as measured
         self.controls = [0.0] * 16
         self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
         self._sim_writer: asyncio.Transport | None = None
@@ -281,6 +285,9 @@ class Daemon:
         self.commander.on_state(self.now_s, state)
         if not self.options.lockstep:
             return  # real time: the precise ticker runs the loops and answers the simulator
+        prev_us, self._prev_sensor_usec = self._prev_sensor_usec, msg.time_usec
+        if prev_us is not None and msg.time_usec - prev_us != self._sensor_dt_us:
+            self._sensor_period_changed(msg.time_usec - prev_us)
         # The attitude loop ticks on its grid of the vehicle clock, whatever rate the simulator
         # sends sensors at (every other step of a 1 kHz stream, every step of a 500 Hz one).
         # (+250 us: a quarter of a 1 kHz step of tolerance, so a clock a microsecond short of
@@ -298,6 +305,33 @@ class Daemon:
             if self.log is not None:
                 self.log_tick(state, compute_s, 0.0)
         self.telemetry()
+
+    def _sensor_period_changed(self, dt_us: int) -> None:
+        if dt_us <= 0:
+            return  # a restarted simulator clock, not a rate
+        self._sensor_dt_us = dt_us
+        self.check_loop_rate()
+
+    def loop_rate_problem(self, attitude_hz: float) -> str | None:
+        """Lockstep: why ``attitude_hz`` cannot tick regularly on the simulator's sensor steps
+        (it must be the sensor rate or divide it), or None. Unknown until sensors arrive."""
+        dt_us = self._sensor_dt_us
+        if not self.options.lockstep or dt_us is None:
+            return None
+        steps = 1e6 / attitude_hz / dt_us
+        if round(steps) >= 1 and abs(steps - round(steps)) < 1e-6:
+            return None
+        return f"attitude rate {attitude_hz:g} Hz does not divide the {1e6 / dt_us:g} Hz sensor rate"
+
+    def check_loop_rate(self) -> None:
+        """Keep the commander's pre-arm verdict on the loop rate current, and say when it changes."""
+        problem = self.loop_rate_problem(self._attitude_hz)
+        if problem != self.commander.loop_rate_problem:
+            self.commander.loop_rate_problem = problem
+            if problem:
+                print(f"flightctl: {problem}: arming refused (set RATE_ATT_HZ, or sim_bridge --sensor-rate)",
+                      file=sys.stderr, flush=True)
+                self.statustext(SEVERITY_WARNING, problem)
 
     def on_realtime_tick(self, deadline_s: float) -> None:
         """Real-time mode: one attitude tick on the wall clock (from :class:`PreciseTicker`)."""
@@ -425,6 +459,7 @@ class Daemon:
 
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._sim_writer = transport
+        self._prev_sensor_usec = None  # the sensor period is measured again on each link
         if reconnected:
             self._clock = (self.now_s + 1.0 / self.setup.params.rates.physics_hz, None)
         self.commander.on_sim_link_up(reconnected=reconnected)
@@ -556,10 +591,20 @@ class Daemon:
         if self.log is not None:
             self.log.text(self.log_time_ns(), severity, text, failsafe=failsafe,
                           name=f"statustext to {link.name}" if link is not None else "statustext")
-        raw = text.encode("utf-8")[:50]
+        raw = text.encode("utf-8")[:STATUSTEXT_MAX_BYTES]
+        if len(raw) <= 50:
+            chunks, text_id = [raw], 0  # id 0: the only chunk
+        else:
+            # MAVLink 2 chunking: one id, chunk_seq from 0; a chunk with a null in it is the
+            # last, so a text of exactly n*50 bytes gets an empty closing chunk
+            self._statustext_id = self._statustext_id % 65535 + 1
+            chunks, text_id = [raw[i:i + 50] for i in range(0, len(raw), 50)], self._statustext_id
+            if len(raw) % 50 == 0:
+                chunks.append(b"")
         targets = [link] if link is not None else self.links
         for target in targets:
-            target.send(target.mav.statustext_encode(severity, raw))
+            for seq, chunk in enumerate(chunks):
+                target.send(target.mav.statustext_encode(severity, chunk, text_id, seq))
 
     def flush_events(self) -> None:
         events, self.commander.events = self.commander.events, []

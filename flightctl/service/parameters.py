@@ -382,6 +382,10 @@ class ParameterService:
         type_name = {v: k for k, v in TYPE_CODES.items()}.get(param_type, f"type {param_type}")
         old_values = list(self.store.values)
         accepted, reason = self.store.set(name, decode_value(param_type, raw), self.daemon.commander.armed, type_name)
+        if accepted and name == "RATE_ATT_HZ":  # lockstep: it must also tick on the simulator's sensor steps
+            reason = self.daemon.loop_rate_problem(self.store.values[index])
+            if reason:
+                accepted, self.store.values[index] = False, old_values[index]
         if accepted and self.store.values != old_values:
             reason = self.apply(PARAMETERS[index], old_values[index])
             if reason:
@@ -414,7 +418,7 @@ class ParameterService:
             if controller not in DESIGNED_OFF_TICK:
                 pipeline = build_pipeline(controller, d.airframe, params)
         except Exception as exc:  # noqa: BLE001 - a design that does not build is refused
-            return f"{spec.name16}: {exc}"[:45]
+            return f"{spec.name16}: {exc}"
         self.generation += 1
 
         def commit(new_pipeline) -> None:
@@ -446,7 +450,7 @@ class ParameterService:
             index = PARAMETERS.index(spec)
             if exc is not None:
                 self.store.values[index] = old_value  # sets made meanwhile stay
-                d.statustext(SEVERITY_WARNING, f"param refused: {spec.name16}: {controller} design failed"[:50])
+                d.statustext(SEVERITY_WARNING, f"param refused: {spec.name16}: {controller} design failed: {exc}")
                 for link in d.links:
                     self.send_value(link, index)
                 return
@@ -474,6 +478,7 @@ class ParameterService:
 
         d = self.daemon
         d._attitude_hz = params.rates.attitude_hz  # the grid of the vehicle clock the lockstep loop ticks on
+        d.check_loop_rate()
         d.attitude_stats = LoopStats("attitude", 1.0 / params.rates.attitude_hz)
         if d._ticker is not None:
             d._ticker.stop()
