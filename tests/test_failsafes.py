@@ -425,6 +425,20 @@ def test_e2e_simulator_loss_disarms_and_a_restarted_simulator_flies_again(stack)
     assert "simulator link lost; reconnecting" in "".join(procs.output["flightctl"])
 
 
+def test_e2e_a_wall_clock_ground_station_on_a_lockstep_stack_is_told_why_it_will_look_lost(stack):
+    """Lockstep runs many times faster than the wall clock, and its timeouts count vehicle
+    time, so a ground station beating at 1 Hz of wall time (QGroundControl, MAVProxy) looks
+    lost between beats. The daemon says so once, with the way out."""
+    gcs = stack.gcs
+    gcs_beat(gcs)
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:  # 1 s of wall time: many seconds of vehicle time
+        gcs.poll()
+    gcs_beat(gcs)
+    text = gcs.said("wall-clock ground stations need real time (flightctl sim)")
+    assert text.startswith("system 255 beats every 1.0 s wall")
+
+
 def test_e2e_a_hung_simulator_is_dropped_after_its_timeout_and_a_new_one_flies(stack):
     """A simulator that keeps its socket open but sends nothing (SIGSTOP: hung) stops sim time
     too, so the daemon times it on the wall clock (--sim-timeout, 1 s): after it, the link is

@@ -244,6 +244,8 @@ class Daemon:
         self._attitude_hz = rates.attitude_hz
         self._last_tick_index: int | None = None
         self._statustext_id = 0  # the last chunked STATUSTEXT's id
+        self._gcs_beats: dict[int, tuple[float, float]] = {}  # lockstep: each GCS's last beat (vehicle s, wall s)
+        self._warned_gcs_pacing = False
         self._prev_sensor_usec: int | None = None  # lockstep: the last sensor step's time_usec
         self._sensor_dt_us: int | None = None  # and the simulator's sensor period, as measured
         self.controls = [0.0] * 16
@@ -508,6 +510,8 @@ class Daemon:
         elif mid == 0:  # HEARTBEAT: a ground station's (not our own echo) keeps the datalink failsafe quiet
             if msg.type == MAV_TYPE_GCS and msg.get_srcSystem() != SYSTEM_ID:
                 self.commander.on_gcs_heartbeat(self.now_s)
+                if self.options.lockstep:
+                    self._check_gcs_pacing(msg.get_srcSystem())
         elif mid == 4:  # PING
             if msg.target_system == 0:
                 link.send(link.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
@@ -515,6 +519,23 @@ class Daemon:
             answer = ftp.reply(bytes(msg.payload)) if self._for_us(msg) else None
             if answer is not None:
                 link.send(link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(), answer))
+
+    def _check_gcs_pacing(self, sysid: int) -> None:
+        """Lockstep: say once if a ground station beats on the wall clock while the vehicle
+        clock runs much faster (QGroundControl, MAVProxy against a lockstep stack): every
+        timeout here is in vehicle time, so its link and its setpoints look lost."""
+        wall = time.monotonic()
+        previous = self._gcs_beats.get(sysid)
+        self._gcs_beats[sysid] = (self.now_s, wall)
+        if previous is None or self._warned_gcs_pacing:
+            return
+        sim_gap, wall_gap = self.now_s - previous[0], wall - previous[1]
+        if wall_gap > 0.5 and sim_gap > 3.0 * wall_gap:
+            self._warned_gcs_pacing = True
+            text = (f"system {sysid} beats every {wall_gap:.1f} s wall = {sim_gap:.0f} s vehicle time: lockstep runs "
+                    f"{sim_gap / wall_gap:.0f}x; wall-clock ground stations need real time (flightctl sim)")
+            print(f"flightctl: {text}", file=sys.stderr, flush=True)
+            self.statustext(SEVERITY_WARNING, text)
 
     def on_command(self, link: Link, msg, command: int, params: tuple[float, ...]) -> None:
         if command == CMD_SET_MESSAGE_INTERVAL:
