@@ -22,7 +22,6 @@ from flightctl.client import Client, free_port  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
 
 ATTITUDE_PERIOD_STEPS = 2  # 1 kHz physics, 500 Hz attitude loop
-POSITION_PERIOD_STEPS = 10  # 100 Hz position loop
 
 
 class FakePlant:
@@ -140,12 +139,16 @@ def test_attitude_setpoint_reaches_the_motors_at_the_next_attitude_tick(plant_fo
     assert steps_until_change(plant, before) <= ATTITUDE_PERIOD_STEPS
 
 
-def test_position_setpoint_reaches_the_motors_within_one_position_period_with_pd(plant_for):
-    """The cascaded PD runs its position loop at 100 Hz: a position target waits at most one
-    position period for the outer loop, then reaches the motors on that attitude tick."""
+@pytest.mark.parametrize("idle_steps", range(5))  # every phase of the 100 Hz position loop
+def test_position_setpoint_reaches_the_motors_at_the_next_attitude_tick_with_pd(plant_for, idle_steps):
+    """The cascaded PD's position loop runs at 100 Hz, and at once on a new setpoint (the
+    daemon re-phases it), so a position target reaches the motors on the next attitude tick
+    whatever the loop's phase; before that change it waited up to one position period."""
     plant = plant_for("pd")
     c = plant.client
     before = arm_in_offboard(plant, lambda: c.position_ned(0.0, 0.0, -1.0))
+    for _ in range(2 * idle_steps):
+        before = plant.step()
     c.position_ned(0.3, 0.0, -1.0)
     plant.idle()
-    assert steps_until_change(plant, before) <= POSITION_PERIOD_STEPS
+    assert steps_until_change(plant, before) <= ATTITUDE_PERIOD_STEPS
