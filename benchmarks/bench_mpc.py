@@ -65,7 +65,7 @@ def solve_row(label: str, result) -> str:
 
 
 def load() -> str:
-    return "load average %.1f %.1f %.1f (2 cores)" % os.getloadavg()
+    return "load average {:.1f} {:.1f} {:.1f} (2 cores)".format(*os.getloadavg())
 
 
 def tick_row(label: str, result, rate_hz: float, attitude_hz: float) -> str:

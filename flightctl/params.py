@@ -219,6 +219,8 @@ def _nmpc_settings(mp: Section, attitude_hz: float) -> NMPCSettings:
         rotor_thrust_weight=rotor_weight,
         solver=solver,
         max_iterations=mp.integer("max_iterations", ge=1),
+        envelope_position_m=mp.number("envelope_position_m", gt=0.0),
+        envelope_tilt_rad=math.radians(mp.number("envelope_tilt_deg", gt=0.0, lt=90.0)),
         tolerance=mp.number("tolerance", gt=0.0),
         solve_time_budget_s=mp.number("solve_time_budget_s", gt=0.0),
     )

@@ -95,6 +95,8 @@ nmpc:                  # nonlinear MPC, direct multiple shooting on the quaterni
   state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
   rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, the LTV MPC's
   solver: fatrop                    # CasADi's structure-exploiting interior point (Vanroye et al. 2023); ipopt also works, slower (README "nmpc")
-  max_iterations: 30                # solver iteration limit; measured at most N in flight (README "nmpc")
+  max_iterations: 30                # solver iteration limit; measured at most 15 on the circles and the diamond (their start)
+  envelope_position_m: 0.3          # beyond this position error (or tilt) the hover LQR flies, back within half of both:
+  envelope_tilt_deg: 60.0           # from 1.4 m off a solve did not converge in 200 iterations; with 0.3 m, hover from 0.5 m and 2 m: no failure, at most 8 iterations
   tolerance: 1.0e-6                 # the solver's convergence tolerance (Fatrop's and IPOPT's default is 1e-8; commands are in N, ~0.1 N)
   solve_time_budget_s: 0.018        # a solve using more CPU time than this is late -> hover LQR until the next; below the 20 ms period

@@ -500,7 +500,7 @@ def test_luukkonen_tracking_at_hover_gives_weight_and_no_torque():
 
 
 def make(name):
-    return make_controller(name, AF, PARAMS, make_trajectory("circle") if name == "tvlqr" else None)
+    return make_controller(name, AF, PARAMS, make_trajectory("circle") if name in ("tvlqr", "nmpc") else None)
 
 
 def tilted_state(position):
@@ -561,7 +561,7 @@ def update_sequence(ctrl):
 
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_reset_makes_a_repeated_sequence_identical(name):
-    pipeline = build_pipeline(name, AF, PARAMS, make_trajectory("circle") if name == "tvlqr" else None)
+    pipeline = build_pipeline(name, AF, PARAMS, make_trajectory("circle") if name in ("tvlqr", "nmpc") else None)
     ctrl = pipeline.controller
     assert isinstance(ctrl, IntegralAction)  # z integral on in the shipped gains: state to reset
     first = update_sequence(ctrl)

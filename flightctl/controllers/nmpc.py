@@ -34,6 +34,11 @@ flat reference (the rotation-vector attitude error, so ``Q`` has the LTV MPC's u
 ``P_f`` the hover DARE solution of the same model, linearised in these coordinates by
 CasADi and discretised by the same integrator: the cost-to-go of the unconstrained tail.
 
+**The envelope.** Far from the reference (beyond ``envelope_position_m`` or
+``envelope_tilt_rad``) the solver, started from the reference, may not converge within its
+iteration limit (measured: from 1.4 m off it did not in 200 iterations, 1.2 s): there the
+hover LQR flies, until the vehicle is back within half of both (the LTV MPC's rule).
+
 **Between solves** the 500 Hz ticks hold the solve's first input, which is what the model
 assumed over the interval (zero-order hold).
 
@@ -54,7 +59,7 @@ import numpy as np
 import scipy.linalg
 
 from flightctl.controllers.base import Controller, RateDivider
-from flightctl.controllers.mpc import BOUND_MARGIN, MPC
+from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC
 from flightctl.controllers.tvlqr import flat_reference, sample_flat_outputs
 from flightctl.mixer import Mixer
 from flightctl.pipeline import MotorLagCompensator
@@ -97,6 +102,8 @@ class NMPCSettings:
     rotor_thrust_weight: float  # R per rotor, 1/N^2
     solver: str  # "fatrop" or "ipopt"
     max_iterations: int  # the solver's iteration limit
+    envelope_position_m: float  # beyond this position error (or tilt) the hover LQR flies (solves converge inside)
+    envelope_tilt_rad: float
     tolerance: float  # the solver's convergence tolerance
     solve_time_budget_s: float  # a solve using more thread CPU time than this is late: LQR until the next
 
@@ -109,6 +116,8 @@ class NMPCStats:
     failures: Counter = field(default_factory=Counter)  # reason -> count
     fallback_ticks: int = 0  # ticks flown by the hover LQR because the last solve failed
     non_finite_state_ticks: int = 0
+    no_position_ticks: int = 0  # ticks flown by the hover LQR because the reference had no position
+    out_of_envelope_ticks: int = 0  # ticks flown by the hover LQR because the vehicle was too far off
     projected_solves: int = 0  # first inputs brought into the mixer's box (solver tolerance)
     iterations: list[int] = field(default_factory=list)
     solve_times_s: list[float] = field(default_factory=list)  # wall clock
@@ -177,6 +186,8 @@ class NMPC:
         self._tick_decay = math.exp(-self._tick_s / self.motor_time_constant_s)
         self._inv_k_f = 1.0 / airframe.thrust_coefficient_n_s2
         self._base_matrix = np.eye(4) - np.outer(self._alloc_inv[:, 3], self._alloc[3])
+        self._cos_envelope_tilt = math.cos(settings.envelope_tilt_rad)
+        self._cos_reentry_tilt = math.cos(ENVELOPE_REENTRY * settings.envelope_tilt_rad)
 
         self._q = np.diag(np.r_[np.asarray(settings.state_weights, dtype=float), np.zeros(4)])
         self._r = settings.rotor_thrust_weight * np.eye(4)
@@ -341,6 +352,7 @@ class NMPC:
         self._f_hat = [self.airframe.weight_n / 4.0] * 4
         self._t_prev: float | None = None
         self._warm: np.ndarray | None = None
+        self._inside = True
 
     def diagnostics(self) -> dict[str, float | int | dict[str, int]]:
         """Counts and solve-time statistics of this flight (``flightctl fly --json`` shows them)."""
@@ -351,6 +363,8 @@ class NMPC:
             "nmpc_failure_reasons": dict(sorted(st.failures.items())),
             "nmpc_fallback_ticks": st.fallback_ticks,
             "nmpc_non_finite_state_ticks": st.non_finite_state_ticks,
+            "nmpc_no_position_ticks": st.no_position_ticks,
+            "nmpc_out_of_envelope_ticks": st.out_of_envelope_ticks,
             "nmpc_projected_solves": st.projected_solves,
             "nmpc_iterations_mean": float(np.mean(st.iterations)) if st.iterations else math.nan,
             "nmpc_iterations_max": max(st.iterations, default=0),
@@ -369,6 +383,7 @@ class NMPC:
     _into_box = MPC._into_box
     _wrench_of = MPC._wrench_of
     _fallback_tick = MPC._fallback_tick
+    _within_envelope = MPC._within_envelope
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         due = self._divider.due(t_s)
@@ -377,6 +392,14 @@ class NMPC:
         if not all(math.isfinite(v) for v in x):
             self.stats.non_finite_state_ticks += 1
             self._command = None
+            return self._fallback_tick(t_s, state, reference)
+        if reference.position_m is None:
+            self.stats.no_position_ticks += 1
+            self._command = self._warm = None
+            return self._fallback_tick(t_s, state, reference)
+        if not self._within_envelope(state, reference):
+            self.stats.out_of_envelope_ticks += 1
+            self._command = self._warm = None
             return self._fallback_tick(t_s, state, reference)
         if due:
             self._command = self._solve(t_s, np.array(x), reference)
