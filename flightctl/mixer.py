@@ -25,6 +25,7 @@ range, with a margin far above rounding. That is checked first, on the same sums
 from __future__ import annotations
 
 import math
+from math import sqrt as _sqrt
 
 import numpy as np
 
@@ -59,8 +60,7 @@ class Mixer:
 
         Unrolled over the four rotors: this runs on every attitude tick.
         """
-        thrust = wrench.thrust_n
-        tx, ty, tz = wrench.torque_n_m
+        thrust, (tx, ty, tz) = wrench
         (t1, t2, t3, t4), (r1, r2, r3, r4), (p1, p2, p3, p4), (y1, y2, y3, y4) = self._columns
         # Nothing saturates: thrust plus roll/pitch (b), and plus yaw (f), inside the range on
         # every rotor. Steps 1-3 would keep the request as it is, and step 4 clip nothing.
@@ -141,11 +141,24 @@ class Mixer:
         return MotorCommand(*self.rotor_speeds_rad_s(wrench))
 
     def rotor_speeds_rad_s(self, wrench: Wrench) -> tuple[tuple[float, float, float, float], bool]:
-        """``(rotor speeds, saturated)``: :meth:`mix` without building the result type."""
-        (f1, f2, f3, f4), saturated = self.rotor_thrusts_n(wrench)
+        """``(rotor speeds, saturated)``: :meth:`mix` without building the result type.
+
+        :meth:`rotor_thrusts_n` written out, operation for operation (this runs on every
+        attitude tick): its fast path here, the full logic called when a bound is near.
+        """
+        thrust, (tx, ty, tz) = wrench
+        (t1, t2, t3, t4), (r1, r2, r3, r4), (p1, p2, p3, p4), (y1, y2, y3, y4) = self._columns
+        d1, d2, d3, d4 = r1 * tx + p1 * ty, r2 * tx + p2 * ty, r3 * tx + p3 * ty, r4 * tx + p4 * ty
+        b1, b2, b3, b4 = t1 * thrust + d1, t2 * thrust + d2, t3 * thrust + d3, t4 * thrust + d4
+        f1, f2, f3, f4 = b1 + y1 * tz, b2 + y2 * tz, b3 + y3 * tz, b4 + y4 * tz
+        lo, hi = self._inside_lo_n, self._inside_hi_n
+        if (lo < b1 < hi and lo < b2 < hi and lo < b3 < hi and lo < b4 < hi
+                and lo < f1 < hi and lo < f2 < hi and lo < f3 < hi and lo < f4 < hi):
+            saturated = False
+        else:
+            (f1, f2, f3, f4), saturated = self._prioritised_thrusts_n(thrust, tx, ty, tz, (d1, d2, d3, d4))
         k = self.k_f
-        sqrt = math.sqrt
-        return (sqrt(f1 / k), sqrt(f2 / k), sqrt(f3 / k), sqrt(f4 / k)), saturated
+        return (_sqrt(f1 / k), _sqrt(f2 / k), _sqrt(f3 / k), _sqrt(f4 / k)), saturated
 
     def wrench_of(self, rotor_thrusts_n: tuple[float, ...]) -> Wrench:
         """The forward map: thrust and torque produced by given rotor thrusts."""

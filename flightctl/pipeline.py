@@ -10,7 +10,7 @@ import math
 
 from flightctl.controllers.base import Controller
 from flightctl.mixer import Mixer
-from flightctl.types import MotorCommand, Reference, VehicleState, Wrench
+from flightctl.types import MotorCommand, Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 
 
@@ -76,4 +76,4 @@ class ControlPipeline:
         wrench = self.controller.update(t_s, state, reference)
         self.last_wrench = wrench
         speeds, saturated = self.mixer.rotor_speeds_rad_s(wrench)
-        return MotorCommand(self.lag.update(speeds), saturated)
+        return fast_new(MotorCommand, (self.lag.update(speeds), saturated))

@@ -16,7 +16,7 @@ import numpy as np
 
 from flightctl.pipeline import ControlPipeline
 from flightctl.trajectories import Trajectory
-from flightctl.types import Reference, VehicleState
+from flightctl.types import Reference, VehicleState, fast_new
 from sim_bridge.plant import ExitStatus, Quadrotor
 from sim_bridge.rotation import IDENTITY_Q, Vec3
 
@@ -128,7 +128,7 @@ def simulate(
     for k in range(n_ticks):
         t = k * dt
         x = state_vector()  # position, velocity, quaternion, body rates, rotor speeds
-        state = VehicleState(x[0:3], x[3:6], x[6:10], x[10:13])
+        state = fast_new(VehicleState, (x[0:3], x[3:6], x[6:10], x[10:13]))
         ref = reference(t)
         if time_ticks:
             t0 = clock()

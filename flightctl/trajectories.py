@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-from flightctl.types import ZERO3, Reference
+from flightctl.types import ZERO3, Reference, fast_new
 from sim_bridge.rotation import Vec3
 
 __all__ = [
@@ -240,7 +240,7 @@ class Circle:
         b3 = w3 - w1s * w1
         a4 = w1s * w1s - 3.0 * w2 * w2 - 4.0 * w1 * w3
         b4 = w4 - 6.0 * w1s * w2
-        return Reference(
+        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.types)
             (rc, rs, z0 * s0),
             (-w1 * rs, w1 * rc, z1 * s1),
             (a2 * rc - w2 * rs, a2 * rs + w2 * rc, z2 * s2),
@@ -249,7 +249,7 @@ class Circle:
             0.0,
             0.0,
             0.0,
-        )
+        ))
 
 
 _DIAMOND_WAYPOINTS: tuple[Vec3, ...] = (
@@ -319,7 +319,7 @@ class Diamond:
         s2 = 60.0 * u * (1.0 + u * (-3.0 + 2.0 * u)) * i2
         s3 = (60.0 + u * (-360.0 + 360.0 * u)) * i3
         s4 = (-360.0 + 720.0 * u) * i4
-        return Reference(
+        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.types)
             (px + s0 * dx, py + s0 * dy, pz + s0 * dz),
             (s1 * dx, s1 * dy, s1 * dz),
             (s2 * dx, s2 * dy, s2 * dz),
@@ -328,7 +328,7 @@ class Diamond:
             0.0,
             0.0,
             0.0,
-        )
+        ))
 
 
 def make_trajectory(name: str, profile: str = "constant") -> Trajectory:

@@ -16,6 +16,12 @@ from sim_bridge.rotation import Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
+#: ``fast_new(Wrench, (thrust_n, torque_n_m))`` builds the same value as
+#: ``Wrench(thrust_n, torque_n_m)`` in about half the time in CPython 3.11, whose class call
+#: runs each NamedTuple's Python-level ``__new__``. For the per-tick paths (runner, pipeline,
+#: trajectories, controllers); every field must be given, in order (no defaults, no check).
+fast_new = tuple.__new__
+
 
 class VehicleState(NamedTuple):
     """The estimated (or true) state the controllers act on."""

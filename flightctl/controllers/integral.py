@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 from flightctl.controllers.base import Controller
-from flightctl.types import Reference, VehicleState, Wrench
+from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.rotation import Vec3
 
 
@@ -45,9 +45,10 @@ class IntegralAction:
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         dt = 0.0 if self._t_prev is None else t_s - self._t_prev
         self._t_prev = t_s
-        if reference.position_m is not None and dt > 0.0:
-            rx, ry, rz = reference.position_m
-            px, py, pz = state.position_m
+        p = reference[0]  # position_m (NamedTuples read by index: a field name is a descriptor call)
+        if p is not None and dt > 0.0:
+            rx, ry, rz = p
+            px, py, pz = state[0]
             ex, ey, ez = rx - px, ry - py, rz - pz
             if math.sqrt(ex * ex + ey * ey + ez * ez) <= self.engage_error_m:
                 lim = self.limit_m_s2
@@ -65,5 +66,5 @@ class IntegralAction:
         ix, iy, iz = self.acceleration_m_s2
         if ix or iy or iz:
             p, v, (ax, ay, az), j, s, yaw, yaw_rate, yaw_accel = reference
-            reference = Reference(p, v, (ax + ix, ay + iy, az + iz), j, s, yaw, yaw_rate, yaw_accel)
+            reference = fast_new(Reference, (p, v, (ax + ix, ay + iy, az + iz), j, s, yaw, yaw_rate, yaw_accel))
         return self.inner.update(t_s, state, reference)

@@ -25,12 +25,12 @@ the gain was designed:
 from __future__ import annotations
 
 import math
+from math import asin, atan2, cos, hypot, sin, sqrt
 
 import numpy as np
 
-from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
-from flightctl.types import Reference, VehicleState, Wrench
+from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 from sim_bridge.rotation import Vec3
 
@@ -76,93 +76,103 @@ class LQR:
     def reset(self) -> None:
         pass
 
-    def _reference_state(self, reference: Reference) -> tuple[float, ...]:
-        """Nominal thrust, its vertical fraction, and the attitude and Euler-rate reference:
-        ``(f_norm, cos_tilt, roll, pitch, yaw, roll', pitch', yaw')``.
-
-        Cached on the values it depends on (acceleration, jerk, yaw, yaw rate) rather than
-        on the ``Reference`` object, which :class:`IntegralAction` rebuilds every tick: a
-        held setpoint is computed once however it is wrapped.
-        """
-        _, _, acceleration, jerk, _, yaw, yaw_rate, _ = reference
+    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        # Written for the tick's cost in CPython 3.11, results to the bit as the plain form:
+        # NamedTuples unpacked rather than read by field name (each field read is a
+        # descriptor call), euler_angles_and_rates() (flightctl.controllers.base) written out
+        # (its lines repeated, operation for operation), the angle wraps' modulo taken only
+        # when the value is outside [0, 2 pi) (where it is the identity), and the result
+        # built by fast_new (flightctl.types).
+        ref_position, ref_velocity, acceleration, jerk, _, heading, yaw_rate, _ = reference
+        position, velocity, (qw, qx, qy, qz), (p, q, r) = state
+        # The flat reference state (f_norm, cos_tilt, roll, pitch, yaw, roll', pitch', yaw'),
+        # cached on the values it depends on (acceleration, jerk, yaw, yaw rate) rather than
+        # on the Reference object, which IntegralAction rebuilds every tick: a held setpoint
+        # is computed once however it is wrapped. In flight the acceleration changes every
+        # tick, so it is compared first.
         key = self._cached_key
-        # In flight the acceleration changes every tick, so it is compared first.
-        if key is None or acceleration != key[0] or jerk != key[1] or yaw != key[2] or yaw_rate != key[3]:
+        if key is None or acceleration != key[0] or jerk != key[1] or heading != key[2] or yaw_rate != key[3]:
             af = self.airframe
             self._cached_nominal = _flat_reference_state(
-                af.mass_kg, af.gravity_m_s2, self._min_force_z_n, acceleration, jerk, yaw, yaw_rate
+                af.mass_kg, af.gravity_m_s2, self._min_force_z_n, acceleration, jerk, heading, yaw_rate
             )
-            self._cached_key = (acceleration, jerk, yaw, yaw_rate)
-        return self._cached_nominal
-
-    def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
-        f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r = self._reference_state(reference)
-        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
-        px, py, pz = state.position_m
-        vx, vy, vz = state.velocity_m_s
-        if reference.position_m is None:
+            self._cached_key = (acceleration, jerk, heading, yaw_rate)
+        f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r = self._cached_nominal
+        # euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
+        roll = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+        sin_pitch = 2.0 * (qw * qy - qz * qx)
+        pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
+        yaw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        sr, cr = sin(roll), cos(roll)
+        cp = cos(pitch)
+        if -1e-6 < cp < 1e-6:
+            cp = 1e-6 if cp >= 0.0 else -1e-6
+        tp = sin(pitch) / cp
+        qs_rc = q * sr + r * cr
+        droll, dpitch, dyaw = p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
+        (px, py, pz), (vx, vy, vz) = position, velocity
+        if ref_position is None:
             ex = ey = ez = 0.0
         else:
-            rx, ry, rz = reference.position_m
+            rx, ry, rz = ref_position
             ex, ey, ez = px - rx, py - ry, pz - rz
-            norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+            norm = sqrt(ex * ex + ey * ey + ez * ez)
             if norm > self.max_position_error_m:
                 scale = self.max_position_error_m / norm
                 ex, ey, ez = ex * scale, ey * scale, ez * scale
-        if reference.velocity_m_s is None:
+        if ref_velocity is None:
             evx, evy, evz = vx, vy, vz
         else:
-            rvx, rvy, rvz = reference.velocity_m_s
+            rvx, rvy, rvz = ref_velocity
             evx, evy, evz = vx - rvx, vy - rvy, vz - rvz
-        heading = reference.yaw_rad
         if heading != 0.0:
             # K is designed about hover at yaw 0, where pitch moves x and roll moves y. About
             # the reference yaw the same holds in the heading frame (Z-Y-X Euler roll and pitch
             # are about its axes), so the horizontal errors are expressed there. Without this
             # a vehicle facing north (ENU yaw 90 degrees, MAVLink's yaw 0) flies away.
-            c, s = math.cos(heading), math.sin(heading)
+            c, s = cos(heading), sin(heading)
             ex, ey = c * ex + s * ey, c * ey - s * ex
             evx, evy = c * evx + s * evy, c * evy - s * evx
         # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
-        # (sim_bridge.rotation.wrap_pi written out: three calls cost more than the arithmetic).
-        e_roll = (roll - roll_r + _PI) % _TWO_PI - _PI
-        e_pitch = (pitch - pitch_r + _PI) % _TWO_PI - _PI
-        e_yaw = (yaw - yaw_r + _PI) % _TWO_PI - _PI
+        # (sim_bridge.rotation.wrap_pi, (a + pi) % 2 pi - pi, written out).
+        e_roll = roll - roll_r + _PI
+        e_roll = (e_roll if 0.0 <= e_roll < _TWO_PI else e_roll % _TWO_PI) - _PI
+        e_pitch = pitch - pitch_r + _PI
+        e_pitch = (e_pitch if 0.0 <= e_pitch < _TWO_PI else e_pitch % _TWO_PI) - _PI
+        e_yaw = yaw - yaw_r + _PI
+        e_yaw = (e_yaw if 0.0 <= e_yaw < _TWO_PI else e_yaw % _TWO_PI) - _PI
         e_droll, e_dpitch, e_dyaw = droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r
         # Each input splits into a translational part (position and velocity errors) and
         # a rotational part (angle and rate errors).
-        if self._blocks is not None:
+        blocks = self._blocks
+        if blocks is not None:
             # Diagonal Q and R decouple the hover model into z, x-pitch, y-roll and yaw
             # chains, so K is block-sparse: 12 products instead of 48.
-            kz, kvz, ky, kvy, kroll, kdroll, kx, kvx, kpitch, kdpitch, kyaw, kdyaw = self._blocks
+            kz, kvz, ky, kvy, kroll, kdroll, kx, kvx, kpitch, kdpitch, kyaw, kdyaw = blocks
             t0, r0 = kz * ez + kvz * evz, 0.0
             t1, r1 = ky * ey + kvy * evy, kroll * e_roll + kdroll * e_droll
             t2, r2 = kx * ex + kvx * evx, kpitch * e_pitch + kdpitch * e_dpitch
             t3, r3 = 0.0, kyaw * e_yaw + kdyaw * e_dyaw
         else:
-            t0, t1, t2, t3 = (k[0] * ex + k[1] * ey + k[2] * ez + k[6] * evx + k[7] * evy + k[8] * evz
-                              for k in self._k)
-            r0, r1, r2, r3 = (k[3] * e_roll + k[4] * e_pitch + k[5] * e_yaw
-                              + k[9] * e_droll + k[10] * e_dpitch + k[11] * e_dyaw for k in self._k)
+            (t0, t1, t2, t3), (r0, r1, r2, r3) = self._full_product(
+                (ex, ey, ez, evx, evy, evz), (e_roll, e_pitch, e_yaw, e_droll, e_dpitch, e_dyaw))
         roll_gain, pitch_gain = self._roll_gain, self._pitch_gain
         if roll_gain > 0.0 and pitch_gain > 0.0:
             # Tilt limit: the translational part of the roll/pitch torque acts as an attitude
             # offset (t / K_angle); keep reference attitude plus offset inside the cone.
             roll_des = roll_r - t1 / roll_gain
             pitch_des = pitch_r - t2 / pitch_gain
-            tilt_des = math.hypot(roll_des, pitch_des)
+            tilt_des = hypot(roll_des, pitch_des)
             if tilt_des > self.tilt_max_rad:
                 scale = self.tilt_max_rad / tilt_des
                 t1 = (roll_r - roll_des * scale) * roll_gain
                 t2 = (pitch_r - pitch_des * scale) * pitch_gain
-        p, q, r = state.body_rate_rad_s
         gyro_x, gyro_y, gyro_z = self._gyro
         # The model's Euler accelerations equal body accelerations at hover; add the
         # gyroscopic term the linearisation dropped.
         # The linear model's thrust acts vertically. Keep its vertical part as the vehicle
         # tilts (T / cos tilt, as seed 000 eq. 1), fading to zero thrust past 90 degrees so an
         # inverted vehicle rights itself instead of driving itself down.
-        _, qx, qy, _ = state.attitude_q
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
         # (max() written as comparisons: a builtin max call costs ~0.3 us in CPython 3.11)
         if cos_tilt > 0.0:
@@ -171,9 +181,21 @@ class LQR:
         else:
             tilt_gain = 0.0
         thrust_n = (f_norm - (t0 + r0)) * tilt_gain
-        return Wrench(
+        return fast_new(Wrench, (
             0.0 if 0.0 > thrust_n else thrust_n,
             (-(t1 + r1) + gyro_x * q * r, -(t2 + r2) + gyro_y * p * r, -(t3 + r3) + gyro_z * p * q),
+        ))
+
+    def _full_product(self, translation: tuple[float, ...], rotation: tuple[float, ...]):
+        """``K e`` split into its translational and rotational parts, for a K that is not
+        block-sparse (a separate method: its generator expressions would make every error a
+        closure cell in :meth:`update`)."""
+        ex, ey, ez, evx, evy, evz = translation
+        e_roll, e_pitch, e_yaw, e_droll, e_dpitch, e_dyaw = rotation
+        return (
+            tuple(k[0] * ex + k[1] * ey + k[2] * ez + k[6] * evx + k[7] * evy + k[8] * evz for k in self._k),
+            tuple(k[3] * e_roll + k[4] * e_pitch + k[5] * e_yaw + k[9] * e_droll + k[10] * e_dpitch
+                  + k[11] * e_dyaw for k in self._k),
         )
 
 
