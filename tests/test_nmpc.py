@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import copy
 import functools
+import importlib.util
 import json
 import math
 import sys
 
 import numpy as np
 import pytest
-
-pytest.importorskip("casadi")  # the nmpc extra; the missing-CasADi error is tested by hiding it below
 
 from flightctl.cli import main
 from flightctl.compare import Scenario, fly_scenario
@@ -32,6 +31,10 @@ from sim_bridge.plant import Quadrotor
 from sim_bridge.rotation import quat_normalize
 
 GAINS = load_yaml_mapping(DEFAULT_GAINS_PATH)
+#: CasADi is the nmpc extra (in the test extra too); without it only the tests of the
+#: missing-CasADi error and of the parameters run.
+needs_casadi = pytest.mark.skipif(importlib.util.find_spec("casadi") is None,
+                                  reason="CasADi (the nmpc extra) is not installed")
 
 
 @functools.cache
@@ -47,6 +50,7 @@ def flight(tau_s: float, trajectory: str, profile: str):
 # --- the model ------------------------------------------------------------------------
 
 
+@needs_casadi
 @pytest.mark.parametrize("transient", [False, True], ids=["rotors-at-command", "rotor-step"])
 def test_one_shooting_interval_matches_the_plant(transient):
     """F(x, u) over 20 ms against the plant (1 kHz RK4, no drag) from a tilted, spinning,
@@ -89,6 +93,7 @@ MEASURED_RMSE_M = {
 }
 
 
+@needs_casadi
 @pytest.mark.parametrize("tau_s,trajectory,profile", sorted(MEASURED_RMSE_M))
 def test_tracks_the_circle_and_diamond_within_measured_bounds(tau_s, trajectory, profile):
     m = flight(tau_s, trajectory, profile).metrics()
@@ -98,6 +103,7 @@ def test_tracks_the_circle_and_diamond_within_measured_bounds(tau_s, trajectory,
     assert m["nmpc_failures"] == 0 and m["nmpc_fallback_ticks"] == 0  # measured: none on any
 
 
+@needs_casadi
 def test_beats_the_linear_mpc_on_the_constant_circle_with_the_slow_motor():
     """Issue 5's target case (<= 10 mm): measured 7.53 mm against the LTV MPC's 9.05 mm
     (tests/test_mpc.py pins that one); the nonlinear model holds through the start, where
@@ -107,6 +113,7 @@ def test_beats_the_linear_mpc_on_the_constant_circle_with_the_slow_motor():
     assert nmpc < 0.9 * 9.05e-3
 
 
+@needs_casadi
 def test_never_commands_a_rotor_beyond_its_limit():
     """The constant-rate circle's start with the slow motor drives rotors to both limits
     (measured: 1.2 % of ticks have a rotor within 0.1 % of 0 or of the maximum); the NMPC's
@@ -124,6 +131,7 @@ def test_never_commands_a_rotor_beyond_its_limit():
     assert at_limit.mean() > 0.005  # the limits were really in play
 
 
+@needs_casadi
 def test_the_pipeline_leaves_the_commands_to_the_nmpc():
     setup = setup_for(0.072)
     assert not build_pipeline("nmpc", setup.airframe, setup.params, make_trajectory("circle")).lag.enabled
@@ -157,6 +165,7 @@ class EveryThirdSolveFails:
         return stats
 
 
+@needs_casadi
 def test_a_failing_solver_hands_its_ticks_to_the_lqr_and_is_counted(monkeypatch):
     """2 s of the slow-motor circle, every third of the 100 solves failing: 33 failures,
     each giving its 10 ticks to the hover LQR (with the lag lead), the flight goes on
@@ -179,6 +188,7 @@ def test_a_failing_solver_hands_its_ticks_to_the_lqr_and_is_counted(monkeypatch)
     assert not result.saturated.any()
 
 
+@needs_casadi
 def test_an_impossible_time_budget_makes_every_solve_late_and_the_lqr_flies():
     result = fly("nmpc", "circle", setup=setup_for(0.072, "nmpc.solve_time_budget_s=1e-9"), duration_s=1.0)
     m = result.metrics()
@@ -229,6 +239,7 @@ def test_bad_nmpc_parameters_are_a_clear_param_error(changes, key, rule):
 # --- selection: flightctl fly and flightctl compare ---------------------------------------
 
 
+@needs_casadi
 def test_fly_json_reports_the_solver_counts(capsys):
     code = main(["fly", "--controller", "nmpc", "--trajectory", "circle", "--duration", "1", "--json",
                  "--set", "nmpc.solve_time_budget_s=1.0"])  # no late solve on a loaded machine
@@ -240,6 +251,7 @@ def test_fly_json_reports_the_solver_counts(capsys):
     assert record["nmpc_solve_ms_p99"] >= record["nmpc_solve_ms_p50"] > 0.0
 
 
+@needs_casadi
 def test_compare_flies_it_and_reports_its_solver_failures():
     scenario = Scenario("circle-1s", "1 s of the circle", "circle", duration_s=1.0, motor_time_constant_s=0.072)
     outcome, _ = fly_scenario("nmpc", scenario)
