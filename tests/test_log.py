@@ -356,8 +356,9 @@ def test_slow_disk_drops_log_records_not_control_ticks(tmp_path):
     # A logger that blocked for its 1 s writes would miss 500 ticks a write (over half of
     # them). Not blocking, the loop misses what the machine's load makes it miss: 0-0.2 %
     # on an idle 2-core machine, ~2 % with or without logging while four other test runs
-    # share it (measured side by side); 5 % leaves room for that.
-    assert misses / (ticks + misses) < 0.05
+    # share it (measured side by side), 7 % at a load average of 8. 20 % still tells the
+    # two apart by a wide margin.
+    assert misses / (ticks + misses) < 0.20
 
 
 def test_flight_arrays_take_a_logged_null_as_nan(tmp_path):
