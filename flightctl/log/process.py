@@ -38,7 +38,7 @@ import threading
 import time
 from pathlib import Path
 
-from flightctl.log.records import Tick
+from flightctl.log.records import Tick, flat_tick
 from flightctl.log.writer import DATAGRAM, KINDS, TEXT, TICK, LogWriter
 
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
@@ -126,7 +126,7 @@ class FlightLog:
     # -- the hot path -------------------------------------------------------------------------------
 
     def tick(self, tick: Tick) -> None:
-        self._batch.append((TICK, tick))
+        self._batch.append((TICK, flat_tick(tick)))
         self._ticks += 1
         if self._ticks >= self._ship_every or len(self._batch) >= self._max_batch:
             self.ship()

@@ -44,6 +44,31 @@ class Tick(NamedTuple):
     misses: int
 
 
+_TARGET_KINDS = (type(None), Reference, AttitudeTarget)
+
+
+def flat_tick(tick: Tick) -> tuple:
+    """``tick`` as plain nested tuples, numbers and strings: what the daemon pickles for the
+    writer process. Pickling the NamedTuples themselves costs a Python-level
+    ``__getnewargs__`` call per tuple: a 10-tick batch (40 items) took 74 us to pickle with
+    them and 36 us flat, here. (:mod:`marshal` would take 26 us, but it writes a numpy
+    scalar, which a controller may hand back, as its raw bytes without a word.)"""
+    target, wrench = tick.target, tick.wrench
+    return (
+        tick.t_ns, tuple(tick.state), _TARGET_KINDS.index(type(target)), None if target is None else tuple(target),
+        None if wrench is None else tuple(wrench), *tick[4:],
+    )
+
+
+def tick_from_flat(flat: tuple) -> Tick:
+    """The :class:`Tick` :func:`flat_tick` flattened (equal to it)."""
+    t_ns, state, kind, target, wrench, *rest = flat
+    return Tick(
+        t_ns, VehicleState(*state), None if target is None else _TARGET_KINDS[kind](*target),
+        None if wrench is None else Wrench(*wrench), *rest,
+    )
+
+
 def stamp(t_ns: int) -> dict[str, int]:
     t_ns = max(int(t_ns), 0)
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}

@@ -109,6 +109,8 @@ class LogWriter:
         kind = item[0]
         if kind == TICK:
             tick: Tick = item[1]
+            if type(tick) is tuple:  # from the daemon's FlightLog: flattened (records.flat_tick)
+                tick = records.tick_from_flat(tick)
             self._ticks_seen += 1
             for topic, message in records.tick_messages(tick, self._ticks_seen % self._pose_every == 1):
                 self._add(topic, tick.t_ns, message)
