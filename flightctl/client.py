@@ -44,6 +44,11 @@ class Client:
 
     def __init__(self, port: int, sysid: int = 245, compid: int = 190) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # Room for about a second of lockstep telemetry at 20x real time (~3500 datagrams a
+        # second): with the default ~200 KiB a client that stops reading for a tenth of a
+        # second (a loaded machine) fills it, and the kernel then drops what comes next,
+        # such as the COMMAND_ACK it is about to wait for. (The kernel caps it at rmem_max.)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
         self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.05)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
