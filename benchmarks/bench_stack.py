@@ -83,7 +83,9 @@ def child(config: dict, cwd: str | None) -> dict:
     for line in reversed(out.stdout.splitlines()):
         if line.startswith("{"):
             return json.loads(line)
-    return {"error": (out.stderr.strip().splitlines() or ["no output"])[-1]}
+    lines = (out.stderr + out.stdout).strip().splitlines()
+    errors = [line for line in lines if "Error" in line or "error:" in line]  # the exception, not the last log line
+    return {"error": (errors or lines or ["no output"])[-1][:200]}
 
 
 def main() -> None:
