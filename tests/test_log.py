@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import os
 import signal
 import subprocess
@@ -245,11 +246,15 @@ def test_flight_log_of_a_lockstep_flight_has_every_channel_and_plots(tmp_path):
     ticks = contents.counts["/vehicle/state"]
     stamps = [t for t, _ in contents.messages["/vehicle/state"]]
     assert ticks == round((stamps[-1] - stamps[0]) / 2e6) + 1  # none missing: one every 2 ms of sim time
-    assert stamps[-1] * 1e-9 >= flown_s - 0.01 and stamps[0] * 1e-9 < 3.0  # from connecting to the end
+    # from connecting (the simulator says at what sim time: it free-runs until then, longer
+    # on a loaded machine) to the end
+    connected = re.search(r"autopilot connected from \S+ at t = ([0-9.]+) s", "".join(stack.processes.output["sim_bridge"]))
+    connected_s = float(connected.group(1))
+    assert stamps[-1] * 1e-9 >= flown_s - 0.01 and abs(stamps[0] * 1e-9 - connected_s) < 0.05
     assert contents.counts["/motors"] == ticks == contents.counts["/setpoint"]
     assert contents.counts["/vehicle/pose"] == pytest.approx(ticks / 10, abs=2)
     assert contents.counts["/tf"] == contents.counts["/vehicle/pose"]
-    assert contents.counts["/timing"] >= int(flown_s) - 1
+    assert contents.counts["/timing"] >= int(flown_s - connected_s) - 1  # once a second while connected
     modes = [m["mode"] for _, m in contents.messages["/mode"]]
     assert modes[:1] == ["HOLD"] and "TAKEOFF" in modes and "OFFBOARD" in modes and "LAND" in modes
     # MAVLink in and out, per peer, the ground-station links decoded

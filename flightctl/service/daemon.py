@@ -530,7 +530,7 @@ class Daemon:
         if previous is None or self._warned_gcs_pacing:
             return
         sim_gap, wall_gap = self.now_s - previous[0], wall - previous[1]
-        if wall_gap > 0.5 and sim_gap > 3.0 * wall_gap:
+        if wall_gap > 0.5 and sim_gap > 2.0 * wall_gap:  # sim-paced clients beat every ~1 s of vehicle time
             self._warned_gcs_pacing = True
             text = (f"system {sysid} beats every {wall_gap:.1f} s wall = {sim_gap:.0f} s vehicle time: lockstep runs "
                     f"{sim_gap / wall_gap:.0f}x; wall-clock ground stations need real time (flightctl sim)")
