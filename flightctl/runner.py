@@ -166,10 +166,12 @@ def simulate(
         velocity_m_s=states[:, 3:6].copy(),
         attitude_q=states[:, 6:10].copy(),
         body_rate_rad_s=states[:, 10:13].copy(),
-        ref_position_m=arr([r.position_m or nan3 for r in rec_ref], 3),
-        ref_velocity_m_s=arr([r.velocity_m_s or nan3 for r in rec_ref], 3),
-        thrust_n=np.array([w.thrust_n for w in rec_wrench], dtype=float),
-        torque_n_m=arr([w.torque_n_m for w in rec_wrench], 3),
+        # (fields by index, [0] position and [1] velocity, [0] thrust and [1] torque: on a
+        # NamedTuple a field name is a descriptor call, several times the cost per row)
+        ref_position_m=arr([r[0] or nan3 for r in rec_ref], 3),
+        ref_velocity_m_s=arr([r[1] or nan3 for r in rec_ref], 3),
+        thrust_n=np.array([w[0] for w in rec_wrench], dtype=float),
+        torque_n_m=arr([w[1] for w in rec_wrench], 3),
         rotor_speed_cmd_rad_s=arr(rec_cmd, 4),
         rotor_speed_rad_s=states[:, 13:17].copy(),
         saturated=np.array(rec_sat, dtype=bool),

@@ -216,11 +216,12 @@ def _flat_reference_state(
     fx, fy, fz = m * ax, m * ay, m * (az + gravity_m_s2)
     fz = min_force_z_n if min_force_z_n > fz else fz  # max(fz, min_force_z_n)
     # desired_axes: b3 along F, b2 = b3 x heading (normalised), b1 = b2 x b3
-    f_norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+    f_norm = sqrt(fx * fx + fy * fy + fz * fz)
     b3x, b3y, b3z = fx / f_norm, fy / f_norm, fz / f_norm
-    cx, cy = math.cos(yaw_rad), math.sin(yaw_rad)
+    # (cos 0 and sin 0 are 1 and 0 exactly: the two calls are skipped for the usual yaw 0)
+    cx, cy = (cos(yaw_rad), sin(yaw_rad)) if yaw_rad else (1.0, 0.0)
     b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
-    n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
+    n2 = sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
     b1x = b2y * b3z - b2z * b3y
     b1y = b2z * b3x - b2x * b3z
@@ -235,15 +236,15 @@ def _flat_reference_state(
     r = yaw_rate_rad_s * b3z
     # euler_angles_of_axes: Z-Y-X angles of [b1 b2 b3]
     sin_pitch = -b1z
-    pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-    roll = math.atan2(b2z, b3z)
-    yaw = math.atan2(b1y, b1x)
+    pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
+    roll = atan2(b2z, b3z)
+    yaw = atan2(b1y, b1x)
     # euler_rates: body rates to Z-Y-X angle rates (cos pitch floored at the singularity)
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
+    sr, cr = sin(roll), cos(roll)
+    cp = cos(pitch)
     if -1e-6 < cp < 1e-6:
         cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = math.sin(pitch) / cp
+    tp = sin(pitch) / cp
     qs_rc = q * sr + r * cr
     return (f_norm, b3z, roll, pitch, yaw, p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
 
