@@ -45,6 +45,11 @@ class PlantState(NamedTuple):
     rotor_speed_rad_s: tuple[float, float, float, float]
 
 
+# ExitStatus.RUNNING read once: EnumType defines __getattr__, which makes every attribute read
+# on an Enum class a slow generic lookup in CPython 3.11 (~1 us under load, per step).
+_RUNNING = ExitStatus.RUNNING
+
+
 @dataclass(frozen=True)
 class Wind:
     """Air velocity in the world frame: a steady part plus an optional 1-cosine gust."""
@@ -275,7 +280,7 @@ class Quadrotor:
         advanced exactly (``w(t) = c + (w0 - c) exp(-t / tau)``) and fed to the classical
         RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h``.
         """
-        if self.status is not ExitStatus.RUNNING:
+        if self.status is not _RUNNING:
             return self.status
         # The airframe constants of _build_rigid_body's closures, as locals: the four stages
         # and both rotor wrenches are written out below rather than called (six calls with

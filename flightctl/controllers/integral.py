@@ -43,7 +43,11 @@ class IntegralAction:
         self._t_prev: float | None = None
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
-        dt = 0.0 if self._t_prev is None else t_s - self._t_prev
+        # Each attribute is read once, into a local: __getattr__ above makes every attribute
+        # read on this class a generic lookup (CPython 3.11 cannot specialise it), several
+        # times the cost of an ordinary one.
+        t_prev, acceleration = self._t_prev, self.acceleration_m_s2
+        dt = 0.0 if t_prev is None else t_s - t_prev
         self._t_prev = t_s
         p = reference[0]  # position_m (NamedTuples read by index: a field name is a descriptor call)
         if p is not None and dt > 0.0:
@@ -52,7 +56,7 @@ class IntegralAction:
             ex, ey, ez = rx - px, ry - py, rz - pz
             if math.sqrt(ex * ex + ey * ey + ez * ez) <= self.engage_error_m:
                 lim = self.limit_m_s2
-                (kx, ky, kz), (ax, ay, az) = self.ki, self.acceleration_m_s2
+                (kx, ky, kz), (ax, ay, az) = self.ki, acceleration
                 ax, ay, az = ax + kx * ex * dt, ay + ky * ey * dt, az + kz * ez * dt
                 # min(max(a, -lim), lim) per axis, written as the builtins compare (same
                 # result, NaN included): each builtin call costs ~0.3 us in CPython 3.11.
@@ -62,8 +66,8 @@ class IntegralAction:
                 ax = lim if lim < ax else ax
                 ay = lim if lim < ay else ay
                 az = lim if lim < az else az
-                self.acceleration_m_s2 = (ax, ay, az)
-        ix, iy, iz = self.acceleration_m_s2
+                self.acceleration_m_s2 = acceleration = (ax, ay, az)
+        ix, iy, iz = acceleration
         if ix or iy or iz:
             p, v, (ax, ay, az), j, s, yaw, yaw_rate, yaw_accel = reference
             reference = fast_new(Reference, (p, v, (ax + ix, ay + iy, az + iz), j, s, yaw, yaw_rate, yaw_accel))
