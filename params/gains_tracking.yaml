@@ -99,4 +99,4 @@ nmpc:                  # nonlinear MPC, direct multiple shooting on the quaterni
   envelope_position_m: 0.3          # beyond this position error (or tilt) the hover LQR flies, back within half of both:
   envelope_tilt_deg: 60.0           # from 1.4 m off a solve did not converge in 200 iterations; with 0.3 m, hover from 0.5 m and 2 m: no failure, at most 8 iterations
   tolerance: 1.0e-6                 # the solver's convergence tolerance (Fatrop's and IPOPT's default is 1e-8; commands are in N, ~0.1 N)
-  solve_time_budget_s: 0.018        # a solve using more CPU time than this is late -> hover LQR until the next; below the 20 ms period
+  solve_time_budget_s: 1.0          # CPU s beyond which a solve is late -> hover LQR until the next. In-process flights (fly, compare) wait for the solver, and a budget near the 8-22 ms solves made results machine-dependent; a real-time host would need <= 0.018 (below the 20 ms period) and a faster solve
