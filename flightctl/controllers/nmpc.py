@@ -59,7 +59,7 @@ import numpy as np
 import scipy.linalg
 
 from flightctl.controllers.base import Controller, RateDivider
-from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC
+from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC, _percentile_ms
 from flightctl.controllers.tvlqr import flat_reference, sample_flat_outputs
 from flightctl.mixer import Mixer
 from flightctl.pipeline import MotorLagCompensator
@@ -126,10 +126,6 @@ class NMPCStats:
     @property
     def failure_count(self) -> int:
         return sum(self.failures.values())
-
-
-def _percentile_ms(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q) * 1e3) if values else math.nan
 
 
 class NMPC:
