@@ -84,6 +84,17 @@ def test_arm_takeoff_offboard_position_and_velocity_then_land_and_disarm(stack):
         api.wait("STATUSTEXT", 5.0, lambda m: "auto-disarmed" in m.text)
 
 
+def test_each_link_numbers_its_frames(stack):
+    """MAVLink's sequence number counts each link's frames, so a ground station can count
+    lost ones (every frame used to carry 0: pymavlink's pack does not advance it)."""
+    api = stack.api
+    seqs = []
+    while len(seqs) < 300:  # more than one wrap of the 8-bit counter
+        seqs += [m.get_seq() for m in api.poll()]
+    steps = {(b - a) % 256 for a, b in zip(seqs, seqs[1:])}
+    assert steps == {1}, steps  # loopback loses nothing: one more each frame
+
+
 def test_command_acks(stack):
     api = stack.api
     assert api.command(12345).result == 3  # UNSUPPORTED

@@ -145,7 +145,14 @@ class Link(asyncio.DatagramProtocol):
 
     def send(self, msg) -> None:
         if self.transport is not None:
-            self._send_bytes(msg.pack(self.mav))
+            self._send_bytes(self._frame(msg))
+
+    def _frame(self, msg) -> bytes:
+        """``msg`` packed with this link's next sequence number (pymavlink's ``pack`` does not
+        advance it; a ground station counts lost frames by it)."""
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return data
 
     def send_many(self, msgs) -> None:
         """Send a burst of messages packed several frames to a datagram (as PX4's UDP link does).
@@ -157,7 +164,7 @@ class Link(asyncio.DatagramProtocol):
             return
         batch = b""
         for msg in msgs:
-            data = msg.pack(self.mav)
+            data = self._frame(msg)
             if batch and len(batch) + len(data) > DATAGRAM_BYTES:
                 self._send_bytes(batch)
                 batch = b""
@@ -467,6 +474,7 @@ class Daemon:
         self.commander.on_sim_link_up(reconnected=reconnected)
         hb = self.sim_mav.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 0, 0, MAV_STATE_STANDBY)
         data = hb.pack(self.sim_mav)
+        self.sim_mav.seq = (self.sim_mav.seq + 1) & 0xFF
         transport.write(data)
         if self.log is not None:
             self.log.datagram(self.log_time_ns(), "out", "sim", "", data)
