@@ -109,3 +109,33 @@ def test_discrete_lqr_controller_uses_the_dlqr_gain_and_hovers():
 def test_shipped_r_is_the_seeds_diag_0_1_1_1_1(gains):
     params = load_setup(gains_path=PARAMS_DIR / gains).params
     assert params.lqr.r_diag == (0.1, 1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("yaw_deg", [90.0, 178.0, -178.0])
+def test_a_large_yaw_change_does_not_push_lqr_away_from_its_position_target(yaw_deg):
+    """From 0.36 m off its target, facing east, told to face the other way: the hover LQR
+    turns and closes the offset without first moving away. With its horizontal errors in the
+    reference's heading frame it grew the offset to 0.60 m (178 deg) before recovering, since
+    until the yaw caught up its pitch and roll pushed the wrong way; se3 and pd do not."""
+    import math
+
+    from flightctl.flight import build_pipeline
+    from flightctl.types import Reference, VehicleState
+    from sim_bridge.plant import Quadrotor
+
+    setup = load_setup()
+    plant = Quadrotor(setup.airframe, dt_s=0.001)
+    plant.reset((0.3, 0.2, 1.0))
+    pipeline = build_pipeline("lqr", setup.airframe, setup.params)
+    target = (0.0, 0.0, 1.0)
+    reference = Reference(target, (0.0, 0.0, 0.0), yaw_rad=math.radians(yaw_deg))
+    offset = math.dist((0.3, 0.2, 1.0), target)
+    worst = 0.0
+    for k in range(5000):
+        if k % 2 == 0:  # the 500 Hz attitude loop on the 1 kHz plant
+            s = plant.state
+            command = pipeline.step(k * 0.001, VehicleState(s[0], s[1], s[2], s[3]), reference)
+        plant.step(command.rotor_speed_rad_s)
+        worst = max(worst, math.dist(plant.state[0], target))
+    assert worst < offset + 0.005  # measured: never beyond the start (0.361 m)
+    assert math.dist(plant.state[0], target) < 0.005  # and there after 5 s

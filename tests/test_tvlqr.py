@@ -432,8 +432,8 @@ def test_tvlqr_tracks_within_measured_bounds(tau_s, name, profile):
 
 @pytest.mark.parametrize("tau_s", MOTOR_TAUS_S)
 def test_tvlqr_beats_hover_lqr_on_the_quintic_circle(tau_s):
-    """The issue's requirement. Measured 1.98e-5 vs 7.99e-5 m (0.005 s) and 4.23e-5 vs
-    8.35e-5 m (0.072 s): the torque feed-forward and the exact reference body rates."""
+    """The issue's requirement. Measured 1.98e-5 vs 1.75e-4 m (0.005 s) and 4.23e-5 vs
+    1.76e-4 m (0.072 s): the torque feed-forward and the exact reference body rates."""
     tv = fly_tvlqr(tau_s, "circle", "quintic").metrics()["rmse_m"]
     lqr = fly_lqr(tau_s, "circle", "quintic").metrics()["rmse_m"]
     assert tv < 0.65 * lqr
@@ -453,7 +453,7 @@ def test_constant_rate_circle_is_decided_by_its_velocity_steps(tau_s):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="measured 2.53e-3 vs 1.79e-3 m (0.005 s) and 6.30e-3 vs 4.34e-3 m (0.072 s) with the "
+    reason="measured 2.53e-3 vs 1.83e-3 m (0.005 s) and 6.30e-3 vs 4.36e-3 m (0.072 s) with the "
     "shipped Q: on the tilted legs the exact linearisation lets roll/pitch act on z, and "
     "Q_z = 16 Q_x,y makes the optimal gain trade horizontal error for vertical (roll torque "
     "per m of z error 2.4x that per m of y error); the unmodelled thrust lag keeps making z "

@@ -125,14 +125,23 @@ class LQR:
         else:
             rvx, rvy, rvz = ref_velocity
             evx, evy, evz = vx - rvx, vy - rvy, vz - rvz
-        if heading != 0.0:
-            # K is designed about hover at yaw 0, where pitch moves x and roll moves y. About
-            # the reference yaw the same holds in the heading frame (Z-Y-X Euler roll and pitch
-            # are about its axes), so the horizontal errors are expressed there. Without this
-            # a vehicle facing north (ENU yaw 90 degrees, MAVLink's yaw 0) flies away.
-            c, s = cos(heading), sin(heading)
-            ex, ey = c * ex + s * ey, c * ey - s * ex
-            evx, evy = c * evx + s * evy, c * evy - s * evx
+        # K is designed about hover at yaw 0, where pitch moves x and roll moves y. At any yaw
+        # the same holds in the vehicle's own heading frame (Z-Y-X Euler roll and pitch are
+        # about its axes), so the horizontal errors are expressed there: in the reference's
+        # heading frame a vehicle facing north flew away, and one still turning towards a new
+        # yaw first flew away from its target. The reference tilt, computed in the
+        # reference's heading frame, is turned into the vehicle's too.
+        c, s = cos(yaw), sin(yaw)
+        ex, ey = c * ex + s * ey, c * ey - s * ex
+        evx, evy = c * evx + s * evy, c * evy - s * evx
+        if (roll_r != 0.0 or pitch_r != 0.0) and yaw != heading:
+            d = yaw - heading
+            cd, sd = cos(d), sin(d)
+            cpr = cos(pitch_r)
+            tx, ty, tz = sin(pitch_r) * cos(roll_r), -sin(roll_r), cpr * cos(roll_r)  # thrust axis, ref heading frame
+            tx, ty = cd * tx + sd * ty, cd * ty - sd * tx
+            roll_r = -asin(-1.0 if ty < -1.0 else 1.0 if ty > 1.0 else ty)
+            pitch_r = atan2(tx, tz)
         # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
         # (sim_bridge.rotation.wrap_pi, (a + pi) % 2 pi - pi, written out).
         e_roll = roll - roll_r + _PI
