@@ -46,3 +46,25 @@ def per_call_distribution_us(fn, n: int = 20000) -> tuple[float, float, float]:
         gc.enable()
     samples.sort()
     return samples[len(samples) // 2], samples[int(0.99 * (len(samples) - 1))], sum(samples) / len(samples)
+
+
+def run_child(script: str, config: dict, cwd: str | None, timeout_s: float) -> dict:
+    """Run ``script --child CONFIG`` in its own process, with ``cwd``'s flightctl and sim_bridge
+    (``PYTHONPATH``, inherited by what it starts) when a baseline checkout is measured; its last
+    JSON line, or ``{"error": ...}`` with the exception line rather than the last log line."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    if cwd is not None:
+        env["PYTHONPATH"] = cwd
+    out = subprocess.run([sys.executable, script, "--child", json.dumps(config)], capture_output=True, text=True,
+                         cwd=cwd or os.getcwd(), env=env, timeout=timeout_s)
+    for line in reversed(out.stdout.splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    lines = (out.stderr + out.stdout).strip().splitlines()
+    errors = [line for line in lines if "Error" in line or "error:" in line]
+    return {"error": (errors or lines or ["no output"])[-1][:200]}

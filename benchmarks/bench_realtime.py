@@ -28,10 +28,10 @@ import argparse
 import asyncio
 import json
 import re
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from _timing import run_child  # noqa: E402
 
 TARGET = "p99 <= 350 us, misses < 0.5 %, CPU <= 20 % of a core"
 LINE = re.compile(r"(\d+) ticks, (\d+) missed \(([\d.]+) %\).*lateness p50 (\d+) / p99 (\d+) / max (\d+) us")
@@ -125,17 +125,7 @@ def ticker_alone(seconds: float, fifo: int, bare: bool) -> dict:
 
 
 def child(config: dict, cwd: str | None) -> dict:
-    env = dict(os.environ)
-    if cwd is not None:
-        env["PYTHONPATH"] = cwd  # that checkout's flightctl and sim_bridge, in this process and its children
-    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(config)], capture_output=True, text=True,
-                         cwd=cwd or os.getcwd(), env=env, timeout=600)
-    for line in reversed(out.stdout.splitlines()):
-        if line.startswith("{"):
-            return json.loads(line)
-    lines = (out.stderr + out.stdout).strip().splitlines()
-    errors = [line for line in lines if "Error" in line or "error:" in line]  # the exception, not the last log line
-    return {"error": (errors or lines or ["no output"])[-1][:200]}
+    return run_child(__file__, config, cwd, timeout_s=600)
 
 
 def row(name: str, r: dict) -> str:

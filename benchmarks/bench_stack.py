@@ -22,10 +22,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from _timing import run_child  # noqa: E402
 
 TARGET_X = 20.0
 
@@ -75,17 +75,7 @@ def fly(controller: str, sim_s: float, log: bool) -> dict:
 
 
 def child(config: dict, cwd: str | None) -> dict:
-    env = dict(os.environ)
-    if cwd is not None:
-        env["PYTHONPATH"] = cwd  # that checkout's flightctl and sim_bridge, here and in the processes it starts
-    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(config)], capture_output=True, text=True,
-                         cwd=cwd or os.getcwd(), env=env, timeout=900)
-    for line in reversed(out.stdout.splitlines()):
-        if line.startswith("{"):
-            return json.loads(line)
-    lines = (out.stderr + out.stdout).strip().splitlines()
-    errors = [line for line in lines if "Error" in line or "error:" in line]  # the exception, not the last log line
-    return {"error": (errors or lines or ["no output"])[-1][:200]}
+    return run_child(__file__, config, cwd, timeout_s=900)
 
 
 def main() -> None:
