@@ -20,6 +20,14 @@ Two departures from the printed equations, both forced by physics:
 * ``K_DD (x''_d - x'')`` needs a measured acceleration the state does not carry, so the
   term is the acceleration feed-forward ``K_DD a_d`` (``x''`` taken as 0).
 
+The ``psi`` in ``phi_d`` and ``theta_d`` is the vehicle's measured yaw, as in ``T`` (the seed
+writes it without the subscript d), not the reference's ``psi_d``. Z-Y-X roll and pitch act about
+the axes of the vehicle's own heading frame, so this ``phi_d, theta_d`` points the thrust axis
+along ``d``. Computed with ``psi_d``, the tilt is turned by ``psi - psi_d`` while the yaw catches up.
+Hovering 0.36 m from its target and told to turn 178 deg, the controller first flew away (the
+offset grew to 0.53 m) because it pushed almost directly away from the target. With ``psi`` it
+never leaves the starting offset (tests/test_luukkonen.py).
+
 Euler rates feed the derivative terms, as in the paper; the desired Euler rates are zero.
 """
 
@@ -110,12 +118,14 @@ class LuukkonenPD:
             if horizontal > max_horizontal:
                 dx, dy = dx * max_horizontal / horizontal, dy * max_horizontal / horizontal
             thrust = m * (dx * b3x + dy * b3y + dzg * b3z)
-            cpd, spd = math.cos(psi_d), math.sin(psi_d)
+            # d turned into the vehicle's heading frame (its measured yaw, not psi_d): Z-Y-X
+            # roll and pitch tilt about that frame's axes, whatever the yaw setpoint is.
+            cy, sy = math.cos(yaw), math.sin(yaw)
             norm = math.sqrt(dx * dx + dy * dy + dzg * dzg)
-            sin_roll_d = (dx * spd - dy * cpd) / norm
+            sin_roll_d = (dx * sy - dy * cy) / norm
             sin_roll_d = sin_roll_d if sin_roll_d < 1.0 else 1.0  # max(-1, min(1, .)), NaN as the builtins
             roll_d = math.asin(sin_roll_d if sin_roll_d > -1.0 else -1.0)
-            pitch_d = math.atan((dx * cpd + dy * spd) / dzg)
+            pitch_d = math.atan((dx * cy + dy * sy) / dzg)
         akp, akd = gains.attitude_kp, gains.attitude_kd
         ixx, iyy, izz = af.inertia_kg_m2
         # Angle errors wrapped to [-pi, pi) (sim_bridge.rotation.wrap_pi written out: three
