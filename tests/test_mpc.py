@@ -64,7 +64,9 @@ def test_first_input_is_the_dare_gains_for_a_small_error_at_hover(held):
     """Unconstrained (a few mm off hover, far from every rotor limit), the QP's first input
     is ``-K e_0`` with ``K`` from the DARE whose solution is the terminal cost: the horizon
     ends in the exact cost-to-go, so the finite-horizon optimum is the infinite-horizon one.
-    OSQP meets it to its tolerance (eps 1e-4 here: measured within 2e-6 N of 0.07 N)."""
+    No bound is active, so the bound-free shortcut answers the replan: exactly (measured
+    within 2e-15 N of 0.07 N); OSQP is held to that optimum in
+    test_the_bound_free_shortcut_is_the_qp_optimum_where_it_applies."""
     af = setup_for(0.072).airframe
     params = setup_for(0.072).params
     traj = make_trajectory("hover")
@@ -247,7 +249,7 @@ def test_with_the_shortcut_the_replans_that_need_osqp_still_fall_back_when_it_fa
 
 def test_the_bound_free_shortcut_is_the_qp_optimum_where_it_applies():
     """Where no bound is active the Riccati optimum is the QP's: OSQP's first input agrees
-    with it to OSQP's tolerance (eps 1e-4: measured within 2e-6 N), from a perturbed state
+    with it to OSQP's tolerance (eps 1e-3 on the prescaled QP: measured within 3e-8 N), from a perturbed state
     in the middle of the circle."""
     setup = setup_for(0.072)
     ctrl = make_controller("mpc", setup.airframe, setup.params, make_trajectory("circle")).inner
@@ -263,21 +265,22 @@ def test_the_bound_free_shortcut_is_the_qp_optimum_where_it_applies():
     assert result.info.status_val == osqp.SolverStatus.OSQP_SOLVED
     nx, nu = ctrl.nx, ctrl.nu
     assert np.max(np.abs(w0)) > 1e-3  # the perturbation moves the rotors
-    assert result.x[nx : nx + nu] == pytest.approx(w0, abs=2e-5)
-    # The predicted error a step on, to OSQP's relative tolerance (measured 5e-5 on 0.5 rad/s rates).
+    assert result.x[nx : nx + nu] == pytest.approx(w0, abs=1e-6)
+    # The predicted error a step on, to OSQP's relative tolerance (measured 3e-5 relative).
     assert result.x[nx + nu : 2 * nx + nu] == pytest.approx(e1, rel=1e-3, abs=1e-5)
 
 
 @pytest.mark.parametrize("trajectory,profile", [("circle", "constant"), ("diamond", "constant")])
 def test_the_shortcut_flies_as_osqp_alone_does(trajectory, profile):
     """Side by side with every replan by OSQP (slow motor): the same flight to OSQP's
-    tolerance (RMSE within 0.1 %, measured 0.005 %; commands within 0.4 mN), with OSQP
+    tolerance (RMSE within 0.1 %, measured 0.03 %; commands within 1.5 mN, measured 0.85 mN at
+    the circle's start, where OSQP alone compounds its tolerance replan after replan), with OSQP
     called only where a bound is active: measured 12 of the circle's 600 replans (its start)
     and none of the diamond's 500."""
     a = flight("mpc", 0.072, trajectory, profile)
     b = fly("mpc", trajectory, setup=setup_for(0.072, "mpc.unconstrained_shortcut=false"), profile=profile)
     assert a.metrics()["rmse_m"] == pytest.approx(b.metrics()["rmse_m"], rel=1e-3)
-    assert np.max(np.abs(a.thrust_n - b.thrust_n)) < 1e-3
+    assert np.max(np.abs(a.thrust_n - b.thrust_n)) < 1.5e-3
     qp = a.metrics()["mpc_solves"] - a.metrics()["mpc_unconstrained_solves"]
     assert qp == (12 if trajectory == "circle" else 0)
     assert b.metrics()["mpc_unconstrained_solves"] == 0

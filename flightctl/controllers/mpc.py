@@ -96,6 +96,7 @@ import operator
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import scipy.linalg
@@ -328,6 +329,21 @@ class MPC:
         ia_r, ia_c = np.nonzero(self._pattern_a)
         ib_r, ib_c = np.nonzero(self._pattern_b)
         n_a, n_b = len(ia_r), len(ib_r)
+        # OSQP sees the QP in scaled variables, e = S_x y and w = s_u v, fixed once: S_x from
+        # the diagonal of the terminal cost P_f (the cost-to-go's curvature along each state,
+        # so each scaled state costs about the same), s_u from the one-step curvature along
+        # each rotor thrust (R dt + Bd' P_f Bd at hover, one value for the four rotors). Each
+        # dynamics row is divided by its state's scale and each bound row by s_u, so the
+        # identities stay ones. The weights span six orders of magnitude (1e4 on positions,
+        # 1e-2 on rates); OSQP's own equilibration (Ruiz) fixed that, but it is redone on every
+        # update of the constraint matrix, each replan here, and cost 0.3-0.45 ms of a 0.64 ms
+        # update (benchmarks/bench_mpc.py). Prescaled, OSQP's scaling is off (reset()).
+        ad_h, bd_h = self._discrete(*(v[None] for v in self._hover_point))
+        state_scale = 1.0 / np.sqrt(np.diag(self._p_final))
+        input_curvature = np.diag(self._r * self.dt_s + bd_h[0].T @ self._p_final @ bd_h[0])
+        input_scale = 1.0 / math.sqrt(float(np.mean(input_curvature)))
+        self._state_scale, self._input_scale = state_scale, input_scale
+        self._value_scale = np.concatenate((state_scale[ia_c] / state_scale[ia_r], input_scale / state_scale[ib_r]))
         self._values_per_knot = n_a + n_b
         stride = nx + nu
         self._n_var = n * stride + nx
@@ -374,13 +390,18 @@ class MPC:
                 p[k * stride : k * stride + nx, k * stride : k * stride + nx] = qd
             p[k * stride + nx : (k + 1) * stride, k * stride + nx : (k + 1) * stride] = rd
         p[n * stride :, n * stride :] = self._p_final
-        self._p = sparse.triu(p.tocsc(), format="csc")
+        self._var_scale = np.concatenate((np.tile(np.concatenate((state_scale, [input_scale] * nu)), n), state_scale))
+        scale = sparse.diags(self._var_scale)
+        self._p = sparse.triu(scale @ p.tocsc() @ scale, format="csc")
+        self._eq_row_scale = np.tile(1.0 / state_scale, n + 1)
         self._l = np.zeros(self._n_con)
         self._u = np.zeros(self._n_con)
 
     def _knot_values(self, ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
-        """Per-knot constraint values (n, values_per_knot): ``-Ad``, ``-Bd`` on the pattern."""
-        return np.concatenate((-ad[:, self._ia[0], self._ia[1]], -bd[:, self._ib[0], self._ib[1]]), axis=1)
+        """Per-knot constraint values (n, values_per_knot): ``-Ad``, ``-Bd`` on the pattern, in
+        the scaled variables (see :meth:`_build_structure`)."""
+        values = np.concatenate((-ad[:, self._ia[0], self._ia[1]], -bd[:, self._ib[0], self._ib[1]]), axis=1)
+        return values * self._value_scale
 
     def _a_matrix(self, ax: np.ndarray) -> sparse.csc_matrix:
         return sparse.csc_matrix((ax, self._a_indices, self._a_indptr), shape=(self._n_con, self._n_var))
@@ -460,6 +481,7 @@ class MPC:
         self._solver.setup(
             self._p, np.zeros(self._n_var), self._a_matrix(values[self._perm]), self._l, self._u,
             verbose=False, warm_starting=True, polishing=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel,
+            scaling=0,  # the QP is prescaled (_build_structure)
             # Termination is checked every 5 iterations (OSQP's default 25 made every warm
             # solve take 25; they converge in ~10-15). No OSQP time_limit: it is wall-clock
             # (see the budget in _replan); max_iter bounds the work instead.
@@ -728,12 +750,13 @@ class MPC:
         l, u = self._l, self._u
         n_eq = self._n_eq
         l[:nx] = e
-        u[:nx] = e
         l[nx:n_eq] = dyn.ravel()
-        u[nx:n_eq] = l[nx:n_eq]
+        l[:n_eq] *= self._eq_row_scale
+        u[:n_eq] = l[:n_eq]
         box = np.concatenate((f0, f0 @ self._base_matrix.T), axis=1).ravel()  # (f0, b0) per knot
-        l[n_eq:] = self._f_lo - box
-        u[n_eq:] = self._f_hi - box
+        inv_su = 1.0 / self._input_scale
+        l[n_eq:] = (self._f_lo - box) * inv_su
+        u[n_eq:] = (self._f_hi - box) * inv_su
         solver = self._solver
         if key != self._last_ax_key:
             flat = np.concatenate((values.ravel(), self._constants))
@@ -742,8 +765,10 @@ class MPC:
         else:
             solver.update(l=l, u=u)
         if warm_x is not None:
-            solver.warm_start(x=warm_x)
-        return solver.solve(raise_error=False)
+            solver.warm_start(x=warm_x / self._var_scale)
+        result = solver.solve(raise_error=False)
+        x = result.x * self._var_scale if result.x is not None else None
+        return SimpleNamespace(x=x, y=result.y, info=result.info)  # x in the QP's own variables (e, w)
 
     def _unconstrained_plan(self, j: int | None, e0: list, da: np.ndarray | None, dyn: np.ndarray, f0: np.ndarray):
         """The QP's optimum without its rotor bounds, if that optimum keeps every bound: then
