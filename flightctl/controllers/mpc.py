@@ -338,7 +338,7 @@ class MPC:
         # 1e-2 on rates); OSQP's own equilibration (Ruiz) fixed that, but it is redone on every
         # update of the constraint matrix, each replan here, and cost 0.3-0.45 ms of a 0.64 ms
         # update (benchmarks/bench_mpc.py). Prescaled, OSQP's scaling is off (reset()).
-        ad_h, bd_h = self._discrete(*(v[None] for v in self._hover_point))
+        _, bd_h = self._discrete(*(v[None] for v in self._hover_point))
         state_scale = 1.0 / np.sqrt(np.diag(self._p_final))
         input_curvature = np.diag(self._r * self.dt_s + bd_h[0].T @ self._p_final @ bd_h[0])
         input_scale = 1.0 / math.sqrt(float(np.mean(input_curvature)))
