@@ -149,12 +149,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_realtime_controller(controller: str, lockstep: bool) -> None:
+    from flightctl.service.parameters import LOCKSTEP_ONLY
+
+    if not lockstep and controller in LOCKSTEP_ONLY:
+        raise ValueError(f"{LOCKSTEP_ONLY[controller]} (flightctl serve without --no-lockstep)")
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     import signal
     import time
 
     from flightctl.launch import Ports, start_processes
 
+    _check_realtime_controller(args.controller, lockstep=False)
     procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True,
                             serve_args=("--no-lockstep",))
     print("flightctl sim: running in real time. Connect QGroundControl or MAVProxy to udp:127.0.0.1:14550, "
@@ -224,8 +232,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     flags = {"takeoff_alt_m": args.takeoff_alt, "offboard_loss_timeout_s": args.offboard_loss_timeout,
              "offboard_loss_land_after_s": args.offboard_loss_land_after}
     service.update({k: v for k, v in flags.items() if v is not None})  # a flag wins over the file
+    controller = args.controller or controller or "pd"
+    _check_realtime_controller(controller, args.lockstep)
     options = ServeOptions(
-        controller=args.controller or controller or "pd",
+        controller=controller,
         sim_host=args.sim[0],
         sim_port=args.sim[1],
         sim_timeout_s=args.sim_timeout,

@@ -75,6 +75,7 @@ def fly(
     wind: Wind | None = None,
     ground_z_m: float | None = None,
     time_ticks: bool = False,
+    preview: bool = True,
 ) -> FlightResult:
     """Fly one trajectory in-process and return the histories.
 
@@ -82,6 +83,8 @@ def fly(
     studies: heavier vehicle, slower motors); by default they are the same.
     ``ground_z_m`` puts a floor in; by default there is none, because the seeds'
     trajectories start at z = 0 as a point in the air (MEAM 620's simulator has no floor).
+    ``preview=False`` builds the controller without the trajectory, as the service builds
+    it: each tick's reference is then all it knows (tvlqr, mpc and nmpc hold it).
     """
     setup = setup or load_setup()
     traj = make_trajectory(trajectory, profile)
@@ -91,7 +94,7 @@ def fly(
         wind=wind,
         ground_z_m=ground_z_m,
     )
-    pipeline = build_pipeline(controller, setup.airframe, setup.params, traj)
+    pipeline = build_pipeline(controller, setup.airframe, setup.params, traj if preview else None)
     name = trajectory if trajectory != "circle" else f"circle-{profile}"
     return simulate(
         plant,

@@ -573,9 +573,22 @@ def test_reset_makes_a_repeated_sequence_identical(name):
     assert second_without_reset != first  # the state carried over really matters
 
 
-def test_tvlqr_without_a_trajectory_is_a_clear_error():
-    with pytest.raises(ValueError, match="known trajectory"):
-        make_controller("tvlqr", AF, PARAMS)
+def test_every_controller_builds_without_a_trajectory_as_the_service_builds_it():
+    """The service knows no trajectory: each controller it offers (CTRL_SEL) builds without
+    one and answers a hover setpoint with about the weight (tvlqr, mpc and nmpc hold it)."""
+    import importlib.util
+
+    from flightctl.controllers import SETPOINT_CONTROLLERS
+    from flightctl.service.parameters import CONTROLLER_CHOICES
+
+    assert set(CONTROLLER_CHOICES) == set(SETPOINT_CONTROLLERS) == set(CONTROLLERS)
+    ref = Reference((0.0, 0.0, 1.0))
+    state = VehicleState((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    for name in SETPOINT_CONTROLLERS:
+        if name == "nmpc" and importlib.util.find_spec("casadi") is None:
+            continue  # the optional extra (tests/test_nmpc.py covers its absence)
+        wrench = make_controller(name, AF, PARAMS).update(0.0, state, ref)
+        assert wrench.thrust_n == pytest.approx(AF.weight_n, rel=0.02), name
 
 
 @pytest.mark.parametrize("rpy", [(0.3, -0.2, 1.0), (-1.2, 0.7, -2.5), (0.0, 0.0, 3.1)])

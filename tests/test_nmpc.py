@@ -211,10 +211,20 @@ def test_without_casadi_building_it_is_a_clear_error(monkeypatch, capsys):
     make_controller("mpc", setup.airframe, setup.params)  # the rest of the stack does not need it
 
 
-def test_without_a_trajectory_it_says_what_it_needs():
+@needs_casadi
+def test_without_a_trajectory_it_holds_the_setpoint_and_converges():
+    """Setpoint mode (the service): the reference held over the horizon, as the LTV MPC
+    holds it. From 0.5 m off (seed 002; the hover LQR flies the first 0.5 s, outside the
+    envelope) it is back within 2 cm by 3 s and the solver never fails (measured, slow
+    motor: RMSE after 2 s 4.8 mm, final 3.9 mm; the LTV MPC's 5.4 and 4.5 mm)."""
     setup = setup_for(0.072)
-    with pytest.raises(ValueError, match="known trajectory"):
-        make_controller("nmpc", setup.airframe, setup.params, None)
+    start = (0.5 / math.sqrt(3.0),) * 3
+    r = fly("nmpc", "hover", setup=setup, preview=False, start_offset_m=start, duration_s=4.0)
+    m = r.metrics()
+    mpc = fly("mpc", "hover", setup=setup, preview=False, start_offset_m=start, duration_s=4.0).metrics()
+    assert m["exit_status"] == "complete" and m["nmpc_failures"] == 0 and m["nmpc_solves"] > 0
+    assert m["final_err_m"] < 0.02
+    assert m["rmse_after_2s_m"] == pytest.approx(mpc["rmse_after_2s_m"], rel=0.25)
 
 
 @pytest.mark.parametrize(

@@ -5,14 +5,17 @@ sockets against the real daemon (``flightctl serve``) and the real plant process
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import random
+import subprocess
+import sys
 
 import pytest
 
-from flightctl.client import NAN, param_value
-from flightctl.launch import start_stack
+from flightctl.client import NAN, Client, param_value
+from flightctl.launch import Ports, start_processes, start_stack
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -252,10 +255,16 @@ def test_a_setpoint_reaches_the_motor_commands_within_one_attitude_period(contro
     assert max(latencies) < 0.002 + 1e-5, latencies  # one 500 Hz attitude period (log stamps are whole us)
 
 
-@pytest.mark.parametrize("controller", ["mpc", "feedback-linearization"])
+@pytest.mark.parametrize("controller", [
+    "tvlqr", "mpc",
+    pytest.param("nmpc", marks=pytest.mark.skipif(importlib.util.find_spec("casadi") is None,
+                                                  reason="CasADi (the nmpc extra) is not installed")),
+    "feedback-linearization",
+])
 def test_the_advanced_controllers_fly_offboard_setpoints_through_mavlink(controller):
-    """`flightctl serve --controller mpc | feedback-linearization`: they fly plain setpoints (the
-    MPC holds the setpoint over its horizon), so the service offers them."""
+    """`flightctl serve --controller tvlqr | mpc | nmpc | feedback-linearization`: they fly
+    plain setpoints (tvlqr, mpc and nmpc hold the setpoint as their reference; nmpc in
+    lockstep only), so the service offers them."""
     s = start_stack(controller)
     try:
         api = s.api
@@ -269,6 +278,30 @@ def test_the_advanced_controllers_fly_offboard_setpoints_through_mavlink(control
         assert math.dist((pos.x, pos.y, pos.z), (0.5, 0.0, -1.0)) < 0.01
     finally:
         s.stop()
+
+
+def test_ctrl_sel_refuses_nmpc_in_real_time_and_says_why():
+    """Its 8-22 ms solves would stall a 2 ms real-time loop: CTRL_SEL 7 is refused, the
+    value echoed unchanged and a STATUSTEXT says why; at start-up `serve --no-lockstep
+    --controller nmpc` exits 2 with the same reason."""
+    from flightctl.service.parameters import CONTROLLER_CHOICES
+
+    ports = Ports.free()
+    gcs = Client(ports.gcs_remote, sysid=255, compid=230)
+    procs = start_processes(ports, lockstep=False, serve_args=("--no-lockstep",))
+    try:
+        gcs.wait("HEARTBEAT", 20.0)
+        echo = gcs.param_set("CTRL_SEL", CONTROLLER_CHOICES.index("nmpc"), 6)  # INT32
+        assert CONTROLLER_CHOICES[param_value(echo)] == "pd"
+        assert "lockstep only" in gcs.said("param refused")
+        echo = gcs.param_set("CTRL_SEL", CONTROLLER_CHOICES.index("tvlqr"), 6)
+        assert CONTROLLER_CHOICES[param_value(echo)] == "tvlqr"
+    finally:
+        procs.stop()
+        gcs.close()
+    done = subprocess.run([sys.executable, "-m", "flightctl.cli", "serve", "--no-lockstep", "--controller", "nmpc",
+                           "--no-log"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "lockstep only" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_ctrl_sel_switches_to_mpc_off_the_tick_and_it_flies():

@@ -465,3 +465,69 @@ def test_tvlqr_beats_hover_lqr_on_the_diamond(tau_s):
     tv = fly_tvlqr(tau_s, "diamond").metrics()["rmse_m"]
     lqr = fly_lqr(tau_s, "diamond").metrics()["rmse_m"]
     assert tv < lqr
+
+
+# --- setpoint mode (no known trajectory: the service) ------------------------------------
+
+
+def test_a_held_setpoint_flies_the_recursions_limit_the_schedule_reaches_on_a_long_hover():
+    """Without a trajectory the reference is held and the gain is the backward recursion's
+    limit about it (the DARE gain at the schedule rate): at a hover setpoint the same wrench,
+    from a perturbed state, as the schedule designed along a 20 s hover at t = 5 s, where
+    the recursion has converged (measured 1e-13 relative)."""
+    held = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+    scheduled = TVLQR(AF, Hover(), Q_DIAG, DEFAULT_R_DIAG, duration_s=20.0)
+    ref = Hover().reference(5.0)
+    state = VehicleState((0.03, -0.02, 1.01), (0.1, 0.05, -0.02), quat_from_euler(0.02, -0.03, 0.1), (0.1, -0.2, 0.05))
+    a, b = held.update(5.0, state, ref), scheduled.update(5.0, state, ref)
+    assert held.held_designs == 1 and held.held_design_failures == 0
+    assert a.thrust_n == pytest.approx(b.thrust_n, rel=1e-9)
+    np.testing.assert_allclose(a.torque_n_m, b.torque_n_m, rtol=1e-7, atol=1e-12)
+    assert abs(a.torque_n_m[0]) > 1e-5  # the perturbation moves it (not a trivial match)
+
+
+def test_a_tilted_setpoint_is_flown_with_the_gain_designed_at_its_tilt():
+    """A setpoint asking 20 deg of tilt (x acceleration g tan 20 deg): the gain is the DARE
+    gain of the model linearised at that tilt and thrust, which differs from the hover gain
+    by 38 % of its largest entry (measured), and it is designed once for as long as the
+    setpoint stays in its grid cell."""
+    ctrl = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+    accel = (AF.gravity_m_s2 * np.tan(np.radians(20.0)), 0.0, 0.0)
+    state = VehicleState((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), quat_from_euler(0.0, np.radians(20.0), 0.0), (0.0, 0.0, 0.0))
+    for k in range(5):
+        ctrl.update(0.002 * k, state, Reference((0.001 * k, 0.0, 1.0), (0.0, 0.0, 0.0), accel))
+    assert ctrl.held_designs == 1
+    ((cell, gains),) = ctrl._held_gains.items()
+    assert cell[1] == round(np.radians(20.0) / 0.02) and cell[0] == cell[2] == 0
+    hover_k = np.array(TVLQR(AF, Hover(), Q_DIAG, DEFAULT_R_DIAG, duration_s=20.0)._gains[0][0])
+    tilted = np.array(gains[0])  # the translational columns, rows T, roll, pitch, yaw torque
+    assert np.abs(tilted - hover_k).max() > 0.25 * np.abs(hover_k).max()
+
+
+@pytest.mark.parametrize("offset_m", [0.5, 2.0])
+def test_setpoint_mode_converges_from_the_seed_offsets(offset_m):
+    """Seed 002's perturbations, the hover setpoint held: within 2 cm by 3 s (measured RMSE
+    after 2 s 11 and 29 mm, final 1.1 and 1.0 mm, as the hover LQR: 11 and 28 mm)."""
+    start = (offset_m / np.sqrt(3.0),) * 3
+    m = fly("tvlqr", "hover", setup=SETUP, preview=False, start_offset_m=start, duration_s=5.0).metrics()
+    assert m["exit_status"] == "complete"
+    assert m["final_err_m"] < 0.02
+    assert m["rmse_after_2s_m"] < 1.3 * (0.0113 if offset_m == 0.5 else 0.0286)
+
+
+def test_setpoint_mode_flies_a_streamed_circle_as_the_hover_lqr_does_designing_a_few_gains():
+    """The circle's references fed one tick at a time, as the service's setpoints come
+    (no preview): 16.6 mm RMSE against the hover LQR's 16.0 (its tilt is 2.3 deg, where the
+    scheduled gain is within 3 % of hover's), with 17 grid points designed in 12 s."""
+    from flightctl.flight import build_pipeline
+    from flightctl.runner import simulate
+    from sim_bridge.plant import Quadrotor
+
+    pipeline = build_pipeline("tvlqr", AF, SETUP.params, None)
+    plant = Quadrotor(AF, dt_s=1.0 / SETUP.params.rates.physics_hz)
+    m = simulate(plant, pipeline, make_trajectory("circle"), duration_s=12.0,
+                 attitude_rate_hz=SETUP.params.rates.attitude_hz).metrics()
+    inner = pipeline.controller.inner  # inside the z integral
+    assert m["exit_status"] == "complete"
+    assert m["rmse_m"] < 1.1 * 0.0160
+    assert 5 <= inner.held_designs <= 30 and inner.held_design_failures == 0

@@ -24,17 +24,18 @@ if TYPE_CHECKING:
     from flightctl.trajectories import Trajectory
 
 CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "tvlqr", "mpc", "nmpc", "feedback-linearization")
-#: Controllers that fly any setpoint (the service's, CTRL_SEL's); tvlqr designs its gains along
-#: one known trajectory. mpc flies a setpoint as a reference held over its horizon.
-SETPOINT_CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "mpc", "feedback-linearization")
+#: Controllers that fly any setpoint (the service's, CTRL_SEL's). Without a known trajectory
+#: tvlqr, mpc and nmpc hold the setpoint as their reference (tvlqr's gain scheduled on it).
+SETPOINT_CONTROLLERS = ("pd", "luukkonen-pd", "lqr", "se3", "tvlqr", "mpc", "nmpc", "feedback-linearization")
 
 
 def make_controller(
     name: str, airframe: Airframe, params: "FlightParams", trajectory: "Trajectory | None" = None
 ) -> Controller:
     """Build controller ``name`` for the airframe model, with gains and rates from ``params``,
-    wrapped in integral action when any integral gain is non-zero. ``tvlqr`` needs the
-    ``trajectory`` it will fly: its gains are designed along it at start-up."""
+    wrapped in integral action when any integral gain is non-zero. ``tvlqr``, ``mpc`` and
+    ``nmpc`` plan along ``trajectory`` when given one (designed at start-up), and hold each
+    setpoint as their reference without one (the service)."""
     controller = _make_bare(name, airframe, params, trajectory)
     gains = params.integral
     if any(gains.ki):
@@ -67,8 +68,6 @@ def _make_bare(name: str, airframe: Airframe, params: "FlightParams", trajectory
             tilt_max_rad=params.tilt_max_rad,
         )
     if name == "tvlqr":
-        if trajectory is None:
-            raise ValueError("tvlqr designs its gains along a known trajectory: fly it with flightctl fly")
         w = params.lqr
         return TVLQR(airframe, trajectory, w.q_diag, w.r_diag, rate_hz=rates.position_hz,
                      tilt_max_rad=params.tilt_max_rad, max_position_error_m=w.max_position_error_m)
@@ -78,8 +77,6 @@ def _make_bare(name: str, airframe: Airframe, params: "FlightParams", trajectory
         return MPC(airframe, params.mpc, fallback, trajectory=trajectory, attitude_rate_hz=rates.attitude_hz,
                    fallback_lag_time_constant_s=params.motor_lag_effective_time_constant_s)
     if name == "nmpc":  # CasADi, an optional extra, is imported when one is built (a clear error without it)
-        if trajectory is None:
-            raise ValueError("nmpc plans along a known trajectory: fly it with flightctl fly or flightctl compare")
         fallback = _make_bare("lqr", airframe, params, None)
         return NMPC(airframe, params.nmpc, fallback, trajectory, attitude_rate_hz=rates.attitude_hz,
                     fallback_lag_time_constant_s=params.motor_lag_effective_time_constant_s)

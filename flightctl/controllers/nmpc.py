@@ -43,9 +43,10 @@ hover LQR flies, until the vehicle is back within half of both (the LTV MPC's ru
 assumed over the interval (zero-order hold).
 
 **Reference.** The flat reference (:func:`~.tvlqr.flat_reference`) along ``trajectory`` is
-precomputed on the knot grid at start-up, as the LTV MPC's schedule; the controller needs a
-known trajectory (``flightctl fly``, ``flightctl compare``; the service's setpoints are
-not wired: see the README).
+precomputed on the knot grid at start-up, as the LTV MPC's schedule. Without a trajectory
+(the service: setpoints whose future is unknown) each setpoint is held over the horizon, as
+the LTV MPC holds it (:meth:`NMPC._held_reference`). The service runs it in lockstep only:
+a solve (8-22 ms here) is longer than the real-time loop's 2 ms attitude period.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from flightctl.controllers.base import Controller, RateDivider
+from flightctl.controllers.base import Controller, RateDivider, desired_axes
 from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC, _percentile_ms
 from flightctl.controllers.tvlqr import flat_reference, sample_flat_outputs
 from flightctl.mixer import Mixer
@@ -66,7 +67,7 @@ from flightctl.pipeline import MotorLagCompensator
 from flightctl.trajectories import Trajectory
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import quat_from_euler
+from sim_bridge.rotation import matrix_to_quat, quat_from_euler
 
 #: The solvers the ``solver`` setting may name (CasADi nlpsol plugins).
 SOLVERS = ("fatrop", "ipopt")
@@ -147,14 +148,12 @@ class NMPC:
         airframe: Airframe,
         settings: NMPCSettings,
         fallback: Controller,
-        trajectory: Trajectory,
+        trajectory: Trajectory | None,
         *,
         attitude_rate_hz: float = 500.0,
         fallback_lag_time_constant_s: float = 0.0,
     ) -> None:
         ca = import_casadi()
-        if trajectory is None:
-            raise ValueError("nmpc plans along a known trajectory: fly it with flightctl fly or flightctl compare")
         if settings.solver not in SOLVERS:
             raise ValueError(f"unknown nmpc solver {settings.solver!r}; choose one of {', '.join(SOLVERS)}")
         self.airframe = airframe
@@ -190,7 +189,7 @@ class NMPC:
         self._step = self._step_function(ca)
         self._p_final = self._terminal_cost(ca)
         self._build_solver(ca)
-        self.schedule = self._build_schedule(trajectory)
+        self.schedule = self._build_schedule(trajectory) if trajectory is not None else None
         self.stats = NMPCStats()
         self.reset()
 
@@ -411,16 +410,18 @@ class NMPC:
         st = self.stats
         st.solves += 1
         n, sched = self.horizon, self.schedule
-        j = max(0, min(round(t_s * self.settings.rate_hz), sched["n"] - n - 1))
-        z_ref = sched["z0"][j : j + n + 1]
+        if sched is not None:
+            j = max(0, min(round(t_s * self.settings.rate_hz), sched["n"] - n - 1))
+            z_ref, f_ref = sched["z0"][j : j + n + 1], sched["f0"][j : j + n]
+            da = np.asarray(reference.acceleration_m_s2, dtype=float) - sched["accel"][j]
+        else:
+            z_ref, f_ref, da = self._held_reference(reference)
         if x[3:7] @ z_ref[0, 3:7] < 0.0:  # the measured quaternion in the reference's hemisphere
             x[3:7] = -x[3:7]
-        acc = sched["accel"][j]
-        da = np.asarray(reference.acceleration_m_s2, dtype=float) - acc
-        params = np.concatenate((x, z_ref.ravel(), sched["f0"][j : j + n].ravel(), da))
+        params = np.concatenate((x, z_ref.ravel(), f_ref.ravel(), da))
         stride = NX + NU
         if self._warm is None:  # the reference itself as the first guess
-            guess = np.concatenate([np.r_[z_ref[k], sched["f0"][j + k]] for k in range(n)] + [z_ref[n]])
+            guess = np.concatenate([np.r_[z_ref[k], f_ref[k]] for k in range(n)] + [z_ref[n]])
         else:  # the previous solution shifted by one knot
             prev = self._warm
             guess = np.concatenate((prev[stride:], prev[-stride:]))
@@ -450,6 +451,30 @@ class NMPC:
             st.projected_solves += 1
             command = self._into_box(command)
         return command
+
+
+    def _held_reference(self, reference: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Setpoint mode (no known trajectory: the service): the reference held over the
+        horizon, as the LTV MPC holds it. Attitude and rotor thrusts from the reference
+        acceleration and yaw, zero body rates, the position advancing with the reference
+        velocity; the whole reference acceleration is the model's offset ``da``, so the held
+        point is an equilibrium. Returns the knots ``z_ref`` (N+1, 17), ``f_ref`` (N, 4), ``da``."""
+        af = self.airframe
+        m, g = af.mass_kg, af.gravity_m_s2
+        ax, ay, az = reference.acceleration_m_s2
+        fz = max(m * (az + g), 0.1 * m * g)  # the thrust keeps 10 % of the weight upward (lqr.py)
+        b1, b2, b3, thrust = desired_axes(m * ax, m * ay, fz, reference.yaw_rad)
+        q = matrix_to_quat(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
+        f0 = self._alloc_inv @ np.array((thrust, 0.0, 0.0, 0.0))
+        v = np.asarray(reference.velocity_m_s or (0.0, 0.0, 0.0), dtype=float)
+        k = np.arange(self.horizon + 1)[:, None] * self.dt_s
+        z_ref = np.empty((self.horizon + 1, NX))
+        z_ref[:, 0:3] = np.asarray(reference.position_m, dtype=float) + k * v
+        z_ref[:, 3:7] = q
+        z_ref[:, 7:10] = v
+        z_ref[:, 10:13] = 0.0
+        z_ref[:, 13:17] = f0
+        return z_ref, np.broadcast_to(f0, (self.horizon, 4)), np.array((ax, ay, az), dtype=float)
 
 
 __all__ = ["NMPC", "SOLVERS", "CasadiMissing", "NMPCSettings", "NMPCStats", "import_casadi"]

@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightctl.controllers.base import euler_angles_and_rates
-from flightctl.controllers.lqr import LQR
+from flightctl.controllers.lqr import LQR, _flat_reference_state
 from flightctl.design import hover_linearization
 from flightctl.trajectories import Trajectory
 from flightctl.types import Reference, VehicleState, Wrench
@@ -94,6 +94,14 @@ SCHEDULE_TOLERANCE_M = 0.5
 #: Above this reference pitch the Euler-angle model (singular at 90 deg) is refused.
 MAX_REFERENCE_PITCH_RAD = math.radians(80.0)
 _SCHEDULE_TOLERANCE_SQ = SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M
+#: Setpoint mode: the grid of operating points the held reference's gain is designed on
+#: (attitude, rad, and thrust, a fraction of the weight), and how many designs are kept.
+#: A reference is at most half a cell from its grid point: measured 0.7 % of the gain's
+#: largest entry at the circle helix's 2.3 deg tilt and 1.3 % at 20 deg, where the gain
+#: differs from hover's by 2.9 % and 38 %; half a thrust cell moves it by 0.01-0.1 %.
+HELD_GRID_RAD = 0.02
+HELD_GRID_THRUST = 0.02
+HELD_CACHE_SIZE = 4096
 
 
 # --- the model ---------------------------------------------------------------------------
@@ -587,6 +595,10 @@ class TVLQRDesign:
 class TVLQR:
     """Gain-scheduled time-varying LQR along one trajectory, one loop at the attitude rate.
 
+    Without a trajectory (``trajectory=None``: the service, which flies setpoints whose
+    future it does not know) it holds each reference as the LTV MPC does: see
+    :meth:`_update_held`.
+
     ``u = u0(t) - K_k (x - x0(t))`` with ``k = floor(t rate_hz)`` (clamped at 0; the hover
     CARE gain and the final hold after the horizon). The nominal ``x0, u0`` comes from the
     stored schedule (the gains are only valid along it), interpolated between samples
@@ -621,7 +633,7 @@ class TVLQR:
     def __init__(
         self,
         airframe: Airframe,
-        trajectory: Trajectory,
+        trajectory: Trajectory | None,
         q_diag=None,
         r_diag=None,
         *,
@@ -640,9 +652,6 @@ class TVLQR:
             r_diag = DEFAULT_R_DIAG
         self.airframe = airframe
         self.trajectory = trajectory
-        self.design = TVLQRDesign.solve(
-            airframe, trajectory, q_diag, r_diag, qf_diag, rate_hz, duration_s, method=method
-        )
         self.rate_hz = float(rate_hz)
         self.max_position_error_m = max_position_error_m
         self.tilt_max_rad = tilt_max_rad
@@ -651,6 +660,16 @@ class TVLQR:
         self._mass = airframe.mass_kg
         self.hover = LQR(
             airframe, tuple(q_diag), tuple(r_diag), max_position_error_m=max_position_error_m, tilt_max_rad=tilt_max_rad
+        )
+        self._q, self._r = np.diag(np.asarray(q_diag, dtype=float)), np.diag(np.asarray(r_diag, dtype=float))
+        self._held_gains: dict[tuple[int, int, int, int], tuple] = {}
+        self.held_designs = 0  # setpoint mode: gains designed so far (grid points flown)
+        self.held_design_failures = 0  # of which had no DARE solution (the hover gain flew there)
+        if trajectory is None:  # setpoint mode (the service): the reference is held, see _update_held
+            self.design = None
+            return
+        self.design = TVLQRDesign.solve(
+            airframe, trajectory, q_diag, r_diag, qf_diag, rate_hz, duration_s, method=method
         )
         d = self.design
         ref = d.reference
@@ -680,31 +699,88 @@ class TVLQR:
     @property
     def gain_matrix(self) -> np.ndarray:
         """The hover gain (what :class:`LQR` exposes); the schedule is ``design.gains``."""
-        return self.design.hover_gain
+        return self.hover.gain_matrix if self.design is None else self.design.hover_gain
 
     def reset(self) -> None:
         self.hover.reset()
 
     def gain_at(self, t_s: float) -> np.ndarray:
-        """The 4x12 gain the controller uses at ``t_s``."""
+        """The 4x12 gain the controller uses at ``t_s`` (along a known trajectory)."""
+        if self.design is None:
+            raise ValueError("setpoint mode: the gain follows the reference, not the time")
         k = int(t_s * self.rate_hz + 1e-9) if t_s > 0.0 else 0
         return self.design.gains[k] if k < self._n else self.design.hover_gain
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        if self.design is None:
+            return self._update_held(t_s, state, reference)
         s = t_s * self.rate_hz + 1e-9
         if 0.0 < s < self._n:
             k = int(s)
-            f = s - k
-            lo, hi = self._samples[k], self._samples[k + 1]
-            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._gains[k]
-        elif s < self._n:  # before the start: the first sample
-            f = 0.0
-            lo = hi = self._samples[0]
-            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._gains[0]
-        else:  # after the horizon: the final hold and the hover gain
-            f = 0.0
-            lo = hi = self._final
-            (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = self._hover_gain
+            return self._track(t_s, state, reference, s - k, self._samples[k], self._samples[k + 1], self._gains[k])
+        if s < self._n:  # before the start: the first sample
+            return self._track(t_s, state, reference, 0.0, self._samples[0], self._samples[0], self._gains[0])
+        # after the horizon: the final hold and the hover gain
+        return self._track(t_s, state, reference, 0.0, self._final, self._final, self._hover_gain)
+
+    # --- setpoint mode: no known trajectory (the service) ---------------------------------
+
+    def _update_held(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
+        """The reference held: its flat state is the nominal (an equilibrium of the model with
+        the reference acceleration as feed-forward, as the LTV MPC holds a setpoint), and
+        the gain is the backward recursion's limit about it, the DARE gain of the model
+        linearised there. Gains are scheduled on a grid of operating points (``HELD_GRID_RAD``
+        of attitude, ``HELD_GRID_THRUST`` of hover thrust), each designed once (~1 ms) the
+        first time it is flown and kept (at most ``HELD_CACHE_SIZE``)."""
+        if reference.position_m is None:
+            return self.hover.update(t_s, state, reference)
+        af = self.airframe
+        ax, ay, az = acceleration = reference.acceleration_m_s2
+        # The flat state of lqr.py: attitude from the acceleration and yaw, Euler rates from
+        # the jerk (zero for a MAVLink setpoint, which has none) and the yaw rate.
+        thrust, _, roll, pitch, yaw, droll, dpitch, dyaw = _flat_reference_state(
+            af.mass_kg, af.gravity_m_s2, 0.1 * af.weight_n, acceleration, reference.jerk_m_s3,
+            reference.yaw_rad, reference.yaw_rate_rad_s)
+        px, py, pz = reference.position_m
+        vx, vy, vz = reference.velocity_m_s or (0.0, 0.0, 0.0)
+        sample = (px, py, pz, roll, pitch, yaw, vx, vy, vz, droll, dpitch, dyaw,
+                  thrust, 0.0, 0.0, 0.0, ax, ay, az, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        cell = (round(roll / HELD_GRID_RAD), round(pitch / HELD_GRID_RAD), round(yaw / HELD_GRID_RAD),
+                round(thrust / (HELD_GRID_THRUST * af.weight_n)))
+        gains = self._held_gains.get(cell)
+        if gains is None:
+            try:
+                gains = self._held_design(cell)
+            except (np.linalg.LinAlgError, ValueError):  # no stabilising solution there: the hover gain
+                self.held_design_failures += 1
+                gains = self._gain_entry(self.hover.gain_matrix)
+            self._held_gains[cell] = gains
+            if len(self._held_gains) > HELD_CACHE_SIZE:
+                del self._held_gains[next(iter(self._held_gains))]  # the oldest
+        return self._track(t_s, state, reference, 0.0, sample, sample, gains)
+
+    def _held_design(self, cell: tuple[int, int, int, int]) -> tuple:
+        """The DARE gain (``Q dt, R dt`` at the schedule rate, as the recursion) of the model
+        linearised at the grid point ``cell``: attitude and thrust of the cell's centre, at rest."""
+        import scipy.linalg
+
+        roll, pitch, yaw = (c * HELD_GRID_RAD for c in cell[:3])
+        x0 = np.zeros((1, 12))
+        x0[0, 3:6] = roll, pitch, yaw
+        u0 = np.array([[cell[3] * HELD_GRID_THRUST * self.airframe.weight_n, 0.0, 0.0, 0.0]])
+        a, b = linearize(self.airframe, x0, u0)
+        ad, bd = discretize(a, b, 1.0 / self.rate_hz)
+        dt = 1.0 / self.rate_hz
+        qd, rd = self._q * dt, self._r * dt
+        p = scipy.linalg.solve_discrete_are(ad[0], bd[0], qd, rd)
+        k = np.linalg.solve(rd + bd[0].T @ p @ bd[0], bd[0].T @ p @ ad[0])
+        self.held_designs += 1
+        return self._gain_entry(k)
+
+    def _track(self, t_s: float, state: VehicleState, reference: Reference, f: float, lo: tuple, hi: tuple,
+               gains: tuple) -> Wrench:
+        """``u = u0 - K (x - x0)`` about the nominal ``f`` of the way from sample ``lo`` to ``hi``."""
+        (k0, k1, k2, k3), (r0, r1, r2, r3), roll_gain, pitch_gain = gains
         (px_a, py_a, pz_a, roll_a, pitch_a, yaw_a, vx_a, vy_a, vz_a, droll_a, dpitch_a, dyaw_a,
          thrust_a, tx_a, ty_a, tz_a, ax_a, ay_a, az_a, spx_a, spy_a, spz_a, svx_a, svy_a, svz_a) = lo
         (px_b, py_b, pz_b, roll_b, pitch_b, yaw_b, vx_b, vy_b, vz_b, droll_b, dpitch_b, dyaw_b,

@@ -49,12 +49,15 @@ if TYPE_CHECKING:
 MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32 = 6, 9
 TYPE_CODES = {"INT32": MAV_PARAM_TYPE_INT32, "REAL32": MAV_PARAM_TYPE_REAL32}
 #: CTRL_SEL's values, in order.
-CONTROLLER_CHOICES = ("pd", "luukkonen-pd", "lqr", "se3", "mpc", "feedback-linearization")  # append only
+CONTROLLER_CHOICES = ("pd", "luukkonen-pd", "lqr", "se3", "mpc", "feedback-linearization", "tvlqr", "nmpc")  # append only
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 #: Controllers whose build solves a design problem (Riccati, a QP's setup: milliseconds to
 #: tens of them): built in the executor and swapped in whole when done, never on a tick.
-DESIGNED_OFF_TICK = ("lqr", "mpc")
-LQR_USERS = ("lqr", "mpc")  # pipelines built from the lqr: weights (the MPC's fallback is the hover LQR)
+DESIGNED_OFF_TICK = ("lqr", "tvlqr", "mpc", "nmpc")  # nmpc: CasADi builds its solver in ~2 s
+LQR_USERS = ("lqr", "tvlqr", "mpc", "nmpc")  # pipelines built from the lqr: weights (the MPCs' fallback is the hover LQR)
+#: Controllers the real-time loop cannot run: a solve longer than the attitude period would
+#: stall it (lockstep is fine: the simulator waits for each answer).
+LOCKSTEP_ONLY = {"nmpc": "nmpc's solves take 8-22 ms here, longer than a 2 ms attitude period: it flies in lockstep only"}
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
       for i, n in enumerate(_R_NAMES)),
     *_axes("INT_KI", "integral.ki", "X Y Z", "1/s^3", 0.0, 100.0, "Integral gain (every controller)"),
     ParamSpec("CTRL_SEL", "controller", "INT32", "", 0, len(CONTROLLER_CHOICES) - 1,
-              "Controller: 0 pd, 1 luukkonen-pd, 2 lqr, 3 se3, 4 mpc, 5 feedback-linearization", read_only_when_armed=True),
+              "Controller: 0 pd, 1 luukkonen-pd, 2 lqr, 3 se3, 4 mpc, 5 feedback-linearization, 6 tvlqr, 7 nmpc",
+              read_only_when_armed=True),
     ParamSpec("RATE_ATT_HZ", "rates_hz.attitude", "INT32", "Hz", 50, 1000,
               "Attitude loop rate; divides physics, multiple of position", read_only_when_armed=True),
     ParamSpec("RATE_POS_HZ", "rates_hz.position", "INT32", "Hz", 10, 1000,
@@ -384,6 +388,10 @@ class ParameterService:
         accepted, reason = self.store.set(name, decode_value(param_type, raw), self.daemon.commander.armed, type_name)
         if accepted and name == "RATE_ATT_HZ":  # lockstep: it must also tick on the simulator's sensor steps
             reason = self.daemon.loop_rate_problem(self.store.values[index])
+            if reason:
+                accepted, self.store.values[index] = False, old_values[index]
+        if accepted and name == "CTRL_SEL" and not self.daemon.options.lockstep:
+            reason = LOCKSTEP_ONLY.get(self.store.controller)
             if reason:
                 accepted, self.store.values[index] = False, old_values[index]
         if accepted and self.store.values != old_values:
