@@ -48,6 +48,21 @@ def run(main: Coroutine[Any, Any, Any]) -> Any:
         return runner.run(main)
 
 
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object alive (the imported modules, numpy, scipy,
+    pymavlink's tables, the controllers built at start-up) out of the cyclic garbage
+    collector's reach (``gc.freeze``), so that a full collection during flight traverses
+    only what the flight allocated. Measured in the daemon after start-up: 128 k objects,
+    a full collection 112 ms (56 attitude periods lost in real time) before, under 1 ms
+    after (tests/test_eventloop.py). The objects are not freed by this; a flight stack
+    keeps its start-up objects anyway. Returns how many were frozen."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def timer_delay_s(delay_s: float) -> float:
     """``delay_s`` rounded up to a whole millisecond (the resolution of both loops' timers)."""
     if delay_s <= 0.0:

@@ -687,6 +687,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ParamError as exc:
         print(f"sim_bridge: {exc}", file=sys.stderr)
         return 2
+    eventloop.freeze_startup_heap()  # a full GC pass would otherwise stall real-time stepping
     try:
         return eventloop.run(serve(cfg))
     except KeyboardInterrupt:  # SIGINT before the handlers were installed

@@ -857,6 +857,7 @@ def set_realtime_priority(priority: int) -> bool:
 
 def serve(setup: Setup, options: ServeOptions) -> int:
     daemon = Daemon(setup, options)
+    eventloop.freeze_startup_heap()  # a full GC pass during flight would otherwise stall the loop ~0.1 s
     try:
         eventloop.run(daemon.run())
     except KeyboardInterrupt:
