@@ -42,8 +42,7 @@ def test_the_real_time_daemon_runs_sched_fifo_and_flies():
         api.wait("HEARTBEAT", 10.0)
         pid = procs.daemon.pid
         threads = {int(t): _policy_and_priority(pid, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
-        assert threads[pid] == (os.SCHED_FIFO, 7)  # the event loop's thread
-        assert sum(1 for p in threads.values() if p == (os.SCHED_FIFO, 7)) >= 2  # and the ticker thread
+        assert threads[pid] == (os.SCHED_FIFO, 7)  # the event loop's thread: the timerfd wakes it for each tick
         assert api.command(400, 1).result == 0  # it still flies: arms, takes off
         assert api.command(22).result == 0
         api.wait("LOCAL_POSITION_NED", 30.0, lambda m: abs(m.z + 1.0) < 0.05)

@@ -1,22 +1,37 @@
 """Loop timing: a precise wall-clock ticker for real-time mode, and per-loop statistics.
 
 ``asyncio.sleep`` rounds every timeout up to a whole millisecond (epoll's resolution), so at
-500 Hz it misses about a quarter of its deadlines. :class:`PreciseTicker` runs in its own
-thread: it sleeps with ``time.sleep`` (``clock_nanosleep``, microsecond resolution) until
-each deadline and hands the tick to the event loop with ``call_soon_threadsafe``. It does
-not spin: a spinning thread holds the GIL, and the event loop thread then waits up to the
-interpreter's switch interval for it. Deadlines are on a fixed grid (``start + k * period``), so
-lateness never accumulates; a tick later than one whole period is counted as missed and
-skipped rather than run in a burst.
+500 Hz it misses about a quarter of its deadlines. :class:`PreciseTicker` wakes the event
+loop itself with a Linux timerfd (``CLOCK_MONOTONIC``, nanosecond resolution) registered as
+one more file the loop polls: the tick runs in the loop's own thread, woken once by the
+kernel, with no thread hand-off (the earlier design slept in a second thread and handed each
+tick over with ``call_soon_threadsafe``: two wake-ups and a GIL transfer per tick, each
+adding this VM's scheduling jitter). The timer is armed ``SPIN_LEAD_S`` before each
+deadline and the tick spins the rest of the way, so a wake-up up to that much late still
+starts on time (the issue's measurement: a timerfd armed ~0.3 ms early plus a short spin
+held median lateness under 1 us). Deadlines are on a fixed grid (``start + k * period``),
+so lateness never accumulates; expirations the loop could not serve in time (the kernel
+counts them) are missed ticks, skipped rather than run in a burst.
+
+Without a timerfd (not Linux) a thread sleeping with ``time.sleep`` (``clock_nanosleep``)
+hands each tick to the loop instead (``mode == "thread"``).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+
+#: How early the timer fires before each deadline; the tick spins the rest, so this is also
+#: what the spin costs (at most 5 % of a core at 500 Hz). Measured side by side with
+#: benchmarks/bench_realtime.py (daemon, log on, loaded machine): 100 us gave lateness p99
+#: 257 us at 17.6 % CPU, 250 us 211 us at 23.2 %; the median is 1-2 us with either.
+SPIN_LEAD_S = 100e-6
 
 
 class LoopStats:
@@ -75,26 +90,112 @@ class LoopStats:
                 f"p99 {s['compute_p99_us']:.0f} us")
 
 
+class _TimerFd:
+    """A periodic ``CLOCK_MONOTONIC`` timerfd: the two libc calls through ctypes (Python 3.11
+    has no ``os.timerfd_create``; 3.13 adds it)."""
+
+    _CLOCK_MONOTONIC, _TFD_NONBLOCK, _TFD_CLOEXEC, _TFD_TIMER_ABSTIME = 1, 0o4000, 0o2000000, 1
+
+    class _Itimerspec(ctypes.Structure):  # struct itimerspec: two struct timespec (tv_sec, tv_nsec)
+        _fields_ = [("it_interval", ctypes.c_long * 2), ("it_value", ctypes.c_long * 2)]
+
+    def __init__(self) -> None:
+        self._libc = ctypes.CDLL(None, use_errno=True)
+        fd = self._libc.timerfd_create(self._CLOCK_MONOTONIC, self._TFD_NONBLOCK | self._TFD_CLOEXEC)
+        if fd < 0:
+            raise OSError(ctypes.get_errno(), "timerfd_create failed")
+        self.fd = fd
+
+    def arm(self, first_s: float, period_s: float) -> None:
+        """Expire at ``first_s`` (absolute, on CLOCK_MONOTONIC) and every ``period_s`` after."""
+        spec = self._Itimerspec()
+        for field, value in (("it_interval", period_s), ("it_value", first_s)):
+            ns = round(value * 1e9)
+            getattr(spec, field)[0], getattr(spec, field)[1] = divmod(ns, 1_000_000_000)
+        if self._libc.timerfd_settime(self.fd, self._TFD_TIMER_ABSTIME, ctypes.byref(spec), None) != 0:
+            raise OSError(ctypes.get_errno(), "timerfd_settime failed")
+
+    def expirations(self) -> int:
+        """Expirations since the last call (0 if none: a spurious wake-up)."""
+        try:
+            return int.from_bytes(os.read(self.fd, 8), "little")
+        except BlockingIOError:
+            return 0
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _monotonic_is_perf_counter() -> bool:
+    """The deadlines are CLOCK_MONOTONIC (the timerfd's clock) and the daemon times ticks with
+    ``time.perf_counter``: on Linux CPython they are the same clock."""
+    return abs(time.clock_gettime(time.CLOCK_MONOTONIC) - time.perf_counter()) < 1e-3
+
+
 class PreciseTicker:
     """Calls ``on_tick(deadline_s)`` in the event loop at a fixed rate on the monotonic clock."""
 
-
-    def __init__(self, rate_hz: float, loop, on_tick: Callable[[float], None], stats: LoopStats) -> None:
+    def __init__(self, rate_hz: float, loop, on_tick: Callable[[float], None], stats: LoopStats,
+                 spin_lead_s: float = SPIN_LEAD_S) -> None:
         self.period_s = 1.0 / rate_hz
         self.loop = loop
         self.on_tick = on_tick
         self.stats = stats
+        self.spin_lead_s = min(spin_lead_s, 0.5 * self.period_s)
+        self._timer: _TimerFd | None = None
+        try:
+            if hasattr(loop, "add_reader") and _monotonic_is_perf_counter():
+                self._timer = _TimerFd()
+        except (OSError, AttributeError, TypeError):
+            self._timer = None
+        self.mode = "timerfd" if self._timer is not None else "thread"
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="flightctl-ticker", daemon=True)
+        self._start_s = 0.0
+        self._k = 0
 
     def start(self) -> None:
-        self._thread.start()
+        if self._timer is None:
+            self._thread.start()
+            return
+        self._start_s = time.perf_counter()
+        self._k = 0
+        self._timer.arm(self._start_s + self.period_s - self.spin_lead_s, self.period_s)
+        self.loop.add_reader(self._timer.fd, self._on_timer)
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._timer is None:
+            self._stop.set()
+            self._thread.join(timeout=1.0)
+            return
+        try:
+            self.loop.remove_reader(self._timer.fd)
+        except (RuntimeError, ValueError):  # the loop closed first
+            pass
+        self._timer.close()
+        self._timer = None
+
+    def _on_timer(self) -> None:
+        """The timer fired (``spin_lead_s`` before the deadline, or later): spin to the
+        deadline, tick. Expirations beyond the first are ticks the loop could not serve in
+        time: counted as missed, skipped."""
+        timer = self._timer
+        if timer is None:
+            return
+        n = timer.expirations()
+        if n == 0:
+            return
+        if n > 1:
+            self.stats.miss(n - 1)
+        self._k += n
+        deadline = self._start_s + self._k * self.period_s
+        clock = time.perf_counter
+        while clock() < deadline:
+            pass
+        self.on_tick(deadline)
 
     def _run(self) -> None:
+        """The thread design (no timerfd): sleep to each deadline, hand the tick to the loop."""
         clock = time.perf_counter
         period = self.period_s
         start = clock()
