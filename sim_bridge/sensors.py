@@ -196,6 +196,59 @@ def odometry_fields(state: PlantState) -> OdometryFields:
     )
 
 
+_HALF_SQRT2 = math.sqrt(0.5)  # the components of q_ENU_NED (sim_bridge.frames)
+
+
+def sensor_step_fields(
+    state: PlantState,
+    specific_force_flu_m_s2: Vec3,
+    home_alt_m: float = Home.alt_m,
+    noise: SensorNoise | None = None,
+) -> tuple[tuple, tuple]:
+    """``(hil_sensor_fields(...), odometry_fields(state))`` as plain tuples, in one pass.
+
+    Every lockstep exchange builds both, so the compositions above are written out here:
+    the frame changes of :mod:`sim_bridge.frames` as the fixed signs and permutations they
+    are (``q_NED_FRD = q_ENU_NED q_ENU_FLU q_FLU_FRD`` is a constant linear map of the four
+    components), the rotations as the rows of ``R(q)``. Measured 3.5 us for the two against
+    the compositions' 10-12 us here, with the same results to the bit (tests/test_wire.py).
+    """
+    (px, py, pz), (vx, vy, vz), (w, x, y, z), (p, q, r), _ = state
+    fx, fy, fz = specific_force_flu_m_s2
+    acc, gyro = (fx, -fy, -fz), (p, -q, -r)  # FLU -> FRD
+    if noise is not None:
+        gyro = noise.gyro(gyro)
+        acc = noise.accel(acc)
+    a = _HALF_SQRT2
+    nw, nx, ny, nz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
+    if nw < 0.0:
+        nw, nx, ny, nz = -nw, -nx, -ny, -nz
+    # magnetometer: R(q_ned)^T m_ned, m_ned = (mn, 0, md)
+    mn, _, md = EARTH_FIELD_NED_GAUSS
+    mag = (
+        (1.0 - 2.0 * (ny * ny + nz * nz)) * mn + 2.0 * (nx * nz - nw * ny) * md,
+        2.0 * (nx * ny - nw * nz) * mn + 2.0 * (ny * nz + nw * nx) * md,
+        2.0 * (nx * nz + nw * ny) * mn + (1.0 - 2.0 * (nx * nx + ny * ny)) * md,
+    )
+    altitude = home_alt_m + pz
+    sensor = (
+        acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
+        ISA_P0_HPA * (1.0 - ISA_K * altitude) ** ISA_EXPONENT, 0.0, altitude, ISA_T0_C - ISA_LAPSE_K_PER_M * altitude,
+        FIELDS_UPDATED, 0,
+    )
+    # velocity in the body: R(q_enu)^T v_enu (FLU), then FRD
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    bx = (1.0 - 2.0 * (yy + zz)) * vx + 2.0 * (xy + wz) * vy + 2.0 * (xz - wy) * vz
+    by = 2.0 * (xy - wz) * vx + (1.0 - 2.0 * (xx + zz)) * vy + 2.0 * (yz + wx) * vz
+    bz = 2.0 * (xz + wy) * vx + 2.0 * (yz - wx) * vy + (1.0 - 2.0 * (xx + yy)) * vz
+    odometry = (
+        MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, py, px, -pz, [nw, nx, ny, nz], bx, -by, -bz,
+        p, -q, -r, UNKNOWN_COVARIANCE, UNKNOWN_COVARIANCE, 0, MAV_ESTIMATOR_TYPE_MOCAP, ODOMETRY_QUALITY,
+    )
+    return sensor, odometry
+
+
 def geodetic_from_ned(home: Home, north_m: float, east_m: float, down_m: float) -> tuple[int, int, int]:
     """Flat-earth ``(lat degE7, lon degE7, alt mm)`` of a NED offset from ``home``."""
     lat = home.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)

@@ -72,9 +72,8 @@ from sim_bridge.rotation import Vec3, quat_from_euler  # noqa: E402
 from sim_bridge.sensors import (  # noqa: E402
     Home,
     SensorNoise,
-    hil_sensor_fields,
     hil_state_quaternion_fields,
-    odometry_fields,
+    sensor_step_fields,
 )
 
 SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
@@ -213,9 +212,9 @@ class Simulator:
         t = self.time_usec
         mav = self.mav  # its seq counts the frames of this link
         seq = mav.seq
-        out = wire.HIL_SENSOR.pack(seq, SYSTEM_ID, COMPONENT_ID, t,
-                                   *hil_sensor_fields(state, force, self.cfg.home.alt_m, self.noise))
-        out += wire.ODOMETRY.pack(seq + 1, SYSTEM_ID, COMPONENT_ID, t, *odometry_fields(state))
+        sensor, odometry = sensor_step_fields(state, force, self.cfg.home.alt_m, self.noise)
+        out = wire.HIL_SENSOR.pack(seq, SYSTEM_ID, COMPONENT_ID, t, *sensor)
+        out += wire.ODOMETRY.pack(seq + 1, SYSTEM_ID, COMPONENT_ID, t, *odometry)
         seq += 2
         if self.step_index % self.state_divider == 0:
             wind = plant.wind.velocity_m_s(plant.t_s)

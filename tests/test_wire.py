@@ -97,3 +97,28 @@ def test_the_log_decodes_telemetry_frames_as_pymavlink_does():
         broken = bytearray(frame)
         broken[-1] ^= 0xFF  # CRC: neither decodes it
         assert decoded_fields(mavlink.MAVLink(None), bytes(broken)) is None
+
+
+def test_the_written_out_sensor_step_is_the_composition_to_the_bit():
+    """sim_bridge.sensors.sensor_step_fields (what each lockstep exchange sends) against
+    hil_sensor_fields and odometry_fields (the frame changes of sim_bridge.frames composed):
+    random attitudes, including w < 0 and near-inverted ones, give the same values exactly."""
+    from sim_bridge.plant import PlantState
+    from sim_bridge.rotation import quat_normalize
+    from sim_bridge.sensors import SensorNoise, hil_sensor_fields, odometry_fields, sensor_step_fields
+
+    rng = random.Random(7)
+    noise = SensorNoise(0.0, 0.0)
+    for _ in range(500):
+        q = quat_normalize(tuple(rng.uniform(-1.0, 1.0) for _ in range(4)))
+        state = PlantState(tuple(rng.uniform(-5, 5) for _ in range(3)), tuple(rng.uniform(-3, 3) for _ in range(3)),
+                           q, tuple(rng.uniform(-9, 9) for _ in range(3)), (0.0,) * 4)
+        force = tuple(rng.uniform(-20, 20) for _ in range(3))
+        sensor, odometry = sensor_step_fields(state, force, 488.0, noise)
+        assert sensor == tuple(hil_sensor_fields(state, force, 488.0, noise))
+        composed = tuple(odometry_fields(state))
+        assert odometry[:12] == composed[:12]  # the covariances are NaN-led: compared by identity below
+        assert odometry[12] is composed[12] and odometry[13] is composed[13] and odometry[14:] == composed[14:]
+    # with noise, the same draws in the same order
+    a, b = SensorNoise(0.01, 0.1, seed=3), SensorNoise(0.01, 0.1, seed=3)
+    assert sensor_step_fields(state, force, 488.0, a)[0] == tuple(hil_sensor_fields(state, force, 488.0, b))
