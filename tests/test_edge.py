@@ -89,3 +89,23 @@ def test_attitude_target_decoding():
         args.update(bad)
         with pytest.raises(edge.SetpointError):
             edge.attitude_target_from_message(**args)
+
+
+def test_the_written_out_odometry_state_is_the_composition_to_the_bit():
+    """edge.state_from_odometry_fast (the daemon's every sensor step) against
+    state_from_odometry (the frame changes of sim_bridge.frames composed), on random
+    un-normalised quaternions of both signs; a zero or NaN quaternion is refused alike."""
+    import random
+
+    from flightctl.service.edge import state_from_odometry, state_from_odometry_fast
+
+    rng = random.Random(3)
+    for _ in range(2000):
+        q = [rng.uniform(-1.0, 1.0) for _ in range(4)]
+        args = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-5, 5), q,
+                tuple(rng.uniform(-3, 3) for _ in range(3)), tuple(rng.uniform(-9, 9) for _ in range(3)))
+        assert state_from_odometry_fast(*args) == state_from_odometry(*args)
+    for bad in ([0.0] * 4, [math.nan, 0.0, 0.0, 1.0]):
+        for f in (state_from_odometry, state_from_odometry_fast):
+            with pytest.raises(ValueError, match="quaternion"):
+                f(0.0, 0.0, 0.0, bad, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))

@@ -287,7 +287,7 @@ class Daemon:
         self.sim_time_usec = msg.time_usec
         self.now_s = offset_s + (msg.time_usec - base_us) * 1e-6
         self.boot_us = round(self.now_s * 1e6)
-        state = edge.state_from_odometry(
+        state = edge.state_from_odometry_fast(
             msg.x, msg.y, msg.z, msg.q, (msg.vx, msg.vy, msg.vz), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         )
         self.state = state
