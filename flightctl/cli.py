@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="override one parameter of either file, e.g. motor_time_constant_s=0.072 or pd.attitude_kp=[400,400,100]",
     )
     fly.add_argument("--ground-z", type=finite_float, default=None, metavar="Z", help="put a floor at this height")
+    fly.add_argument("--no-preview", dest="preview", action="store_false",
+                     help="build the controller without the trajectory, as the service does: each tick's reference "
+                     "is all it knows (tvlqr, mpc and nmpc then hold it)")
     fly.add_argument("--plot", metavar="DIR", default=None, help="write the seed 001 figures (PNG) here")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
 
@@ -321,6 +324,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         start_offset_m=tuple(args.start_offset),
         ground_z_m=args.ground_z,
+        preview=args.preview,
     )
     metrics = result.metrics()
     rt = metrics["sim_s"] / metrics["wall_s"] if metrics["wall_s"] > 0 else math.inf

@@ -295,3 +295,15 @@ def test_console_script_bad_input_subprocess():
 def test_bad_serve_addresses_are_argparse_errors(capsys, argv, fragments):
     code, _out, err = run(capsys, "serve", *argv)
     assert_clean_failure(code, err, "usage:", "error:", *fragments)
+
+
+def test_fly_no_preview_builds_the_controller_as_the_service_does(capsys):
+    """--no-preview: the MPC is built without the trajectory, so it holds each reference
+    instead of previewing the circle's velocity steps: measured 7.1 mm against 4.9 mm with
+    the preview (default motor)."""
+    results = {}
+    for flag in ((), ("--no-preview",)):
+        code, out, err = run(capsys, "fly", "--controller", "mpc", "--trajectory", "circle", "--json", *flag)
+        assert code == 0, err
+        results[flag] = json.loads(out.strip().splitlines()[-1])["rmse_m"]
+    assert results[()] < 0.006 and results[("--no-preview",)] > 1.2 * results[()]

@@ -517,17 +517,17 @@ def test_setpoint_mode_converges_from_the_seed_offsets(offset_m):
 
 def test_setpoint_mode_flies_a_streamed_circle_as_the_hover_lqr_does_designing_a_few_gains():
     """The circle's references fed one tick at a time, as the service's setpoints come
-    (no preview): 16.6 mm RMSE against the hover LQR's 16.0 (its tilt is 2.3 deg, where the
+    (no preview): 16.5 mm RMSE against the hover LQR's 15.9 (its tilt is 2.3 deg, where the
     scheduled gain is within 3 % of hover's), with 17 grid points designed in 12 s."""
     from flightctl.flight import build_pipeline
     from flightctl.runner import simulate
     from sim_bridge.plant import Quadrotor
 
     pipeline = build_pipeline("tvlqr", AF, SETUP.params, None)
-    plant = Quadrotor(AF, dt_s=1.0 / SETUP.params.rates.physics_hz)
+    plant = Quadrotor(AF, dt_s=1.0 / SETUP.params.rates.physics_hz, ground_z_m=None)  # as flightctl fly: no floor
     m = simulate(plant, pipeline, make_trajectory("circle"), duration_s=12.0,
                  attitude_rate_hz=SETUP.params.rates.attitude_hz).metrics()
     inner = pipeline.controller.inner  # inside the z integral
     assert m["exit_status"] == "complete"
-    assert m["rmse_m"] < 1.1 * 0.0160
+    assert m["rmse_m"] < 1.1 * 0.0159
     assert 5 <= inner.held_designs <= 30 and inner.held_design_failures == 0
