@@ -80,8 +80,8 @@ mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2
   solve_time_budget_s: 0.01         # replan CPU time (s) beyond which it is late -> hover LQR until the next one; half the 20 ms period
   max_iterations: 200               # OSQP max_iter (~5 ms here); measured at most 40 in flight, 35 on re-entering the envelope
   rho: 1.0                          # OSQP's initial ADMM step: OSQP's 0.1 took 200 iterations on re-entry, 0.3 70, 1 35, 3 35, 10 230
-  eps_abs: 1.0e-3                   # OSQP tolerances, OSQP's defaults (Stellato et al. 2020), on the prescaled QP (flightctl.controllers.mpc):
-  eps_rel: 1.0e-3                   # first input within 3e-8 N of the exact bound-free optimum; 16 iterations mean where 1e-4 takes 20 (README "MPC")
+  eps_abs: 1.0e-3                   # OSQP tolerances, OSQP's defaults (Stellato et al. 2020), on the prescaled QP (flightctl.controllers.mpc): replans
+  eps_rel: 1.0e-3                   # with a rotor bound active: first input within 4e-4 N of a tight solve (1e-4: 2e-4 N), 13 iterations mean (1e-4: 18)
   unconstrained_shortcut: true      # the bound-free optimum (Riccati, exact) is the QP's when it keeps every rotor bound: OSQP solves only the replans where it does not (flightctl.controllers.mpc)
 
 nmpc:                  # nonlinear MPC, direct multiple shooting on the quaternion model (issue 5 item 2, the CasADi option), flightctl.controllers.nmpc

@@ -392,3 +392,24 @@ def test_fly_json_reports_the_solver_counts(capsys):
     assert record["mpc_fallback_ticks"] == 0
     assert record["mpc_solve_ms_p50"] > 0.0 and record["mpc_solve_ms_p99"] >= record["mpc_solve_ms_p50"]
     assert "mpc_solves 50" in out  # the human-readable line too
+
+
+@pytest.mark.parametrize("zeroed", [0, 5], ids=["x", "yaw"])
+def test_a_zero_state_weight_is_flown_not_a_crash(zeroed):
+    """Q >= 0 is allowed, and a state the cost never sees has no curvature to scale the QP
+    by: it used to make the prescaling infinite and OSQP raise (non-convex). From 0.1 m off
+    the hover point the flight completes, OSQP never fails."""
+    weights = [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
+    weights[zeroed] = 0.0
+    setup = setup_for(0.072, f"mpc.state_weights={weights}")
+    m = fly("mpc", "hover", setup=setup, start_offset_m=(0.05, 0.05, 0.05), duration_s=3.0).metrics()
+    assert m["exit_status"] == "complete" and m["mpc_failures"] == 0
+
+
+def test_osqp_needs_few_iterations_on_the_slow_motor_circle():
+    """The prescaled QP and the warm start (primal from the bound-free optimum, in the
+    scaled variables): measured 12.9 iterations a solve over the 12 OSQP replans (20.4
+    unscaled at eps 1e-4; 35 with the warm start left unscaled)."""
+    m = flight("mpc", 0.072, "circle").metrics()
+    assert m["mpc_solves"] - m["mpc_unconstrained_solves"] == 12
+    assert m["mpc_iterations_mean"] <= 16.0

@@ -339,7 +339,12 @@ class MPC:
         # update of the constraint matrix, each replan here, and cost 0.3-0.45 ms of a 0.64 ms
         # update (benchmarks/bench_mpc.py). Prescaled, OSQP's scaling is off (reset()).
         _, bd_h = self._discrete(*(v[None] for v in self._hover_point))
-        state_scale = 1.0 / np.sqrt(np.diag(self._p_final))
+        curvature = np.diag(self._p_final).copy()
+        # A state the cost never sees (a zero weight, allowed: Q >= 0) has no curvature of its
+        # own; it gets the median scale of the others rather than an infinite one.
+        weighted = curvature > 1e-12 * curvature.max()
+        curvature[~weighted] = np.median(curvature[weighted])
+        state_scale = 1.0 / np.sqrt(curvature)
         input_curvature = np.diag(self._r * self.dt_s + bd_h[0].T @ self._p_final @ bd_h[0])
         input_scale = 1.0 / math.sqrt(float(np.mean(input_curvature)))
         self._state_scale, self._input_scale = state_scale, input_scale
