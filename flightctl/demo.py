@@ -2,8 +2,9 @@
 
 Starts ``sim_bridge`` and ``flightctl serve`` in lockstep, then a bundled pymavlink client
 arms, takes off, goes to the helix start, streams the helix as offboard position,
-velocity and acceleration setpoints (paced by sim time), holds, lands and disarms. The
-seed 001 figures are drawn from the telemetry alone.
+velocity and acceleration setpoints (on a 50 Hz grid of sim time, each stamped with its time
+and sent 100 ms ahead of it), holds, lands and disarms. The seed 001 figures are drawn from
+the telemetry alone.
 """
 
 from __future__ import annotations
@@ -24,6 +25,18 @@ ARM, TAKEOFF, LAND, SET_MODE = 400, 22, 21, 176
 #: SET_POSITION_TARGET_LOCAL_NED: position, velocity, acceleration and yaw used; yaw rate ignored.
 MASK_PVA_YAW = 0x800
 ALTITUDE_M = 1.0  # the helix is flown 1 m above the floor (the seeds' z = 0 is in the air)
+#: The helix is streamed as samples on a grid of vehicle time, one per LOCAL_POSITION_NED (50 Hz),
+#: each stamped with the whole millisecond it describes...
+SAMPLE_PERIOD_MS = 20
+#: ...and sent this far ahead of it: the daemon holds it until then and flies it from then on
+#: (commander: setpoint_lead_max_s, 0.2 s). Sent at the time it describes, a sample landed a
+#: median 2 ms late in vehicle time, 1 in 130 by 10 ms or more, at worst 29 ms (a wall-clock client
+#: on a lockstep stack); meanwhile the daemon flew the sample before, which is wrong across the
+#: helix's velocity steps (t = 0 and T): one 18 ms late start cost +9 % RMSE. With two stacks
+#: flying at once the client lagged the vehicle by up to 44 ms, and at 60 ms ahead one flight in
+#: 50 still erred at T as a late sample does; 100 ms ahead (50 ms of wall time at --max-speed 2),
+#: the least margin seen in 20 such flights was 56 ms.
+LEAD_MS = 5 * SAMPLE_PERIOD_MS
 
 
 @dataclass
@@ -54,42 +67,51 @@ def fly_helix(api: Client, controller: str, profile: str = "constant", max_rotor
     _expect_ack(api, TAKEOFF)
     api.wait("LOCAL_POSITION_NED", 60.0, lambda m: abs(m.z + ALTITUDE_M) < 0.02 and abs(m.vz) < 0.05)
 
-    t0_ms = api.sim_ms
-
-    def setpoint(t_s: float):
+    def setpoint(t_s: float, stamp_ms: int) -> None:
         """Send the helix sample at helix time ``t_s``, stamped with the vehicle time it is for."""
         ref = traj.reference(t_s)
         p = world_vector((ref.position_m[0], ref.position_m[1], ref.position_m[2] + ALTITUDE_M))
         v = world_vector(ref.velocity_m_s)
         a = world_vector(ref.acceleration_m_s2)
-        stamp_ms = max(int(t0_ms + t_s * 1000.0), 0) if t_s >= 0.0 else api.sim_ms
         api.send(api.mav.set_position_target_local_ned_encode(
             stamp_ms, 1, 1, 1, MASK_PVA_YAW, *p, *v, *a, math.pi / 2, 0.0))
-        return ref
 
     # Settle at rest at the helix start (t < 0: the start point with zero derivatives; the
     # constant-rate helix's own t = 0 sample already carries its full speed).
-    setpoint(-1.0)
+    setpoint(-1.0, api.sim_ms)
     _expect_ack(api, SET_MODE, 1, 6, 0)  # OFFBOARD
-    api.fly_for(5.0, lambda: setpoint(-1.0))
-    # The helix starts at the next position sample's vehicle time. (Starting at "the newest
-    # time seen" would let another stream's stamp set the phase, and the first helix sample
-    # would then be one 50 Hz sample late in some runs and not in others.)
+    api.fly_for(5.0, lambda: setpoint(-1.0, api.sim_ms))
+    # Helix time 0 is LEAD_MS after the next position sample's vehicle time (not "the newest
+    # time seen": another stream's stamp would set the phase). Sample k is helix time k periods,
+    # stamped t0 + k periods in whole ms; the telemetry of grid point k is the one whose stamp
+    # is nearest it (time_boot_ms may read 1 ms low; the index then still comes out right).
     start_ms = api.sim_ms
-    t0_ms = math.inf
+    t0_ms: int | None = None
+    lead = LEAD_MS // SAMPLE_PERIOD_MS
+    n_samples = round((traj.duration_s + 2.0) * 1000.0) // SAMPLE_PERIOD_MS  # rows: helix time [0, T + 2 s)
+    sent = 0  # samples 0 .. sent - 1 are out
+    k = -1  # the grid point of the last row
     rows = []
-    duration_s = traj.duration_s + 2.0
     deadline = time.monotonic() + 120.0
-    while t0_ms == math.inf or api.sim_ms - t0_ms < duration_s * 1000.0:
+    while k < n_samples - 1:
         if time.monotonic() > deadline:
             raise TimeoutError("the vehicle's clock stopped during the helix")
         for msg in api.poll():
             if msg.get_type() != "LOCAL_POSITION_NED" or msg.time_boot_ms <= start_ms:
                 continue
-            if t0_ms == math.inf:
-                t0_ms = msg.time_boot_ms
-            t = (msg.time_boot_ms - t0_ms) * 1e-3
-            setpoint(t)  # a trajectory sample: the vehicle follows it until the next one
+            if t0_ms is None:
+                t0_ms = msg.time_boot_ms + LEAD_MS
+            now_k = round((msg.time_boot_ms - t0_ms) / SAMPLE_PERIOD_MS)
+            while sent <= now_k + lead:  # normally one: the sample LEAD_MS ahead of this telemetry
+                setpoint(sent * SAMPLE_PERIOD_MS / 1000.0, t0_ms + sent * SAMPLE_PERIOD_MS)
+                sent += 1
+            if now_k >= n_samples:  # past the end (the last rows' datagrams were lost)
+                k = now_k
+                break
+            if now_k <= k:  # before helix time 0, or a grid point already recorded
+                continue
+            k = now_k
+            t = k * SAMPLE_PERIOD_MS / 1000.0
             here = traj.reference(t)
             servo = api.last.get("SERVO_OUTPUT_RAW")
             motors = [(getattr(servo, f"servo{i}_raw", 1000) - 1000) / 1000.0 * max_rotor_speed_rad_s

@@ -208,16 +208,21 @@ def test_arming_is_refused_when_the_attitude_rate_cannot_tick_on_the_sensor_step
 
 @pytest.mark.parametrize("controller", ["lqr"])
 def test_mavlink_flight_agrees_with_in_process_flight(controller):
-    """The same controllers, unchanged: the circle helix flown through MAVLink (setpoints
-    streamed at 50 Hz of sim time by the bundled client, stamped with the vehicle time they
-    describe, state from ODOMETRY) matches the in-process flight's RMSE. The issue asks for
-    10 %; measured against 15.9 mm in-process, the MAVLink flight is bimodal: 16.1-16.4 mm
-    (+2-3 %) in most runs and 17.5 mm (+10.3 %) in about one run in four, on an idle
-    machine, log on or off (the client's 50 Hz view agrees with the daemon's 500 Hz one
-    within 2 %, checked from the flight log, so this is the flight, not its sampling). The
-    bad mode is the wall-clock client's samples landing one way or the other of the helix's
-    velocity steps; it is not yet explained further. So the bound here is 12 %: the issue's
-    10 % is met in the common mode only (README, Status)."""
+    """The same controllers, unchanged: the circle helix flown through MAVLink (the bundled
+    client streams it on a 50 Hz grid of sim time, each sample stamped with the vehicle time
+    it describes and sent 100 ms ahead; the daemon holds a sample until its time; state from
+    ODOMETRY) is the in-process flight: lqr 15.905 mm against 15.860 mm (+0.3 %), or 15.966
+    mm (+0.7 %) when helix time 0 falls on an odd millisecond, between 500 Hz ticks (the
+    daemon's time_boot_ms reads 1 ms low for about 3 ms in 10, int() of a float clock, and
+    the client may start its grid from such a stamp). 30 of 30 runs were one or the other, at
+    load averages 1.0-2.9, two stacks flying at once in 20 of them.
+
+    It was bimodal, 16.1-16.5 mm and 17.4-17.5 mm one run in four, while each sample went out
+    at the time it describes and the daemon flew the one before until it landed: across the
+    velocity steps (t = 0, T = 10 s) that was wrong for as long as a sample took, 0-4 ms
+    usually, up to 29 ms (18 ms at t = 0: +9 %); and when the telemetry at T read 1 ms low,
+    the client sent a moving sample for t = 9.999 s, which was followed 20 ms past the end
+    (+10 %)."""
     from flightctl.demo import fly_helix
     from flightctl.flight import fly
 
@@ -227,7 +232,10 @@ def test_mavlink_flight_agrees_with_in_process_flight(controller):
         result = fly_helix(s.api, controller)
     finally:
         s.stop()
-    assert result.rmse_m == pytest.approx(in_process, rel=0.12)
+    assert result.rmse_m == pytest.approx(in_process, rel=0.10)  # issue 3
+    # The same flight: +0.3 % or +0.7 % measured; any sample flown late or past a velocity
+    # step (the old modes: +1.6 % to +10 %) breaks 1.5 %.
+    assert result.rmse_m == pytest.approx(in_process, rel=0.015)
 
 
 @pytest.mark.parametrize("controller", ["pd", "lqr"])

@@ -45,6 +45,9 @@ SEVERITY_CRITICAL, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 4, 5, 6
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 # Event kinds: the flight log lists the failsafe ones
 EVENT_INFO, EVENT_FAILSAFE = "info", "failsafe"
+#: time_boot_ms is whole milliseconds and the vehicle clock a float sum: a stamp this close to
+#: a time counts as that time (else a sample due now could wait a tick on a rounding error).
+STAMP_TOLERANCE_S = 0.0005
 
 
 class Mode(enum.Enum):
@@ -90,6 +93,7 @@ class ServiceParams:
     offboard_loss_land_after_s: float = 5.0  # then land after holding this long (COM_FAIL_ACT_T-like)
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
     setpoint_extrapolation_s: float = 0.2  # how far a position+velocity setpoint is followed between samples
+    setpoint_lead_max_s: float = 0.2  # a position setpoint stamped up to this far ahead is held until its time
     max_position_m: float = 100.0  # setpoints beyond this are absurd for this vehicle
     max_speed_m_s: float = 5.0
     max_acceleration_m_s2: float = 15.0
@@ -116,7 +120,6 @@ class Event:
 class _Setpoint:
     reference: Reference | None
     attitude: AttitudeTarget | None
-    received_s: float
     sample_s: float  # the vehicle time the setpoint describes (its stamp, or its arrival)
 
 
@@ -129,9 +132,12 @@ class Commander:
     landed: bool = True
     events: list[Event] = field(default_factory=list)
     changed: bool = False  # an arming or mode change since the last heartbeat
+    setpoint_changed: bool = False  # a setpoint took force (arrived for now, or came due) since the daemon looked
     sim_connected: bool = False
     loop_rate_problem: str | None = None  # set by the daemon: the attitude rate cannot tick here
     _setpoint: _Setpoint | None = None
+    _pending: list[_Setpoint] = field(default_factory=list)  # samples stamped ahead, by stamp, not yet due
+    _setpoint_rx_s: float | None = None  # when the last setpoint (in force or pending) arrived
     _hold: Reference | None = None
     _mode_entered_s: float = 0.0
     _path_start: Vec3 = (0.0, 0.0, 0.0)
@@ -281,6 +287,8 @@ class Commander:
         self.armed = False
         self.changed = True
         self._setpoint = None
+        self._pending = []
+        self._setpoint_rx_s = None
         self._fence_breach_s, self._fence_hold = None, False
         if self.mode is not Mode.HOLD:
             self.mode = Mode.HOLD
@@ -347,24 +355,64 @@ class Commander:
     # -- offboard setpoints -----------------------------------------------------------------
 
     def offboard_reference(self, reference: Reference, stamp_s: float | None = None) -> None:
-        """A position-target setpoint. ``stamp_s`` is its ``time_boot_ms`` (vehicle time):
-        when it is plausible (not in the future, not older than the extrapolation window),
-        the setpoint is taken as a trajectory sample at that time, so how late a client's
-        packet lands does not matter; otherwise the arrival time is used."""
+        """A position-target setpoint. ``stamp_s`` is its ``time_boot_ms`` (vehicle time).
+
+        * Stamped within the extrapolation window before the vehicle clock: a trajectory
+          sample at that time, so how late a client's packet lands does not matter.
+        * A position setpoint stamped up to ``setpoint_lead_max_s`` ahead: held until the
+          clock reaches its stamp, then flown from there. A client that streams a trajectory
+          a little ahead so has each sample in force at its own time, across a step in
+          velocity too, however late within the lead its packet lands.
+        * Otherwise (PX4 ignores the field; MAVSDK sends its own clock, MAVProxy 0), and for
+          velocity-only setpoints: the arrival time, and the setpoint is flown at once.
+
+        A setpoint revises the trajectory from its time on: samples pending at or after it
+        are dropped. Stamps are compared within :data:`STAMP_TOLERANCE_S`."""
         now = self._now_s
+        p = self.params
         sample = now
-        if stamp_s is not None and now - self.params.setpoint_extrapolation_s <= stamp_s <= now:
-            sample = stamp_s
+        ahead = False
+        if stamp_s is not None:
+            if now - p.setpoint_extrapolation_s <= stamp_s <= now + STAMP_TOLERANCE_S:
+                sample = stamp_s
+            elif reference.position_m is not None and now + STAMP_TOLERANCE_S < stamp_s <= now + p.setpoint_lead_max_s:
+                sample, ahead = stamp_s, True
         clamped = self._fence_clamp_reference(reference)
         if clamped is not reference and not self._fence_clamping:
             self.announce(SEVERITY_WARNING, "setpoint beyond the geofence: clamped to it", EVENT_FAILSAFE)
         self._fence_clamping = clamped is not reference
-        self._setpoint = _Setpoint(clamped, None, now, sample)
+        self._promote_due(now)
+        pending = self._pending
+        if pending and pending[-1].sample_s >= sample:
+            self._pending = pending = [q for q in pending if q.sample_s < sample]
+        setpoint = _Setpoint(clamped, None, sample)
+        if ahead:
+            pending.append(setpoint)  # in stamp order: every later one was just dropped
+        else:
+            self._setpoint = setpoint
+            self.setpoint_changed = True
+        self._setpoint_rx_s = now
         self._offboard_lost_s = None
 
     def offboard_attitude(self, target: AttitudeTarget) -> None:
-        self._setpoint = _Setpoint(None, target, self._now_s, self._now_s)
+        self._setpoint = _Setpoint(None, target, self._now_s)
+        self.setpoint_changed = True
+        self._pending = []
+        self._setpoint_rx_s = self._now_s
         self._offboard_lost_s = None
+
+    def _promote_due(self, now_s: float) -> None:
+        """The newest pending sample whose stamp the clock has reached is put in force."""
+        pending = self._pending
+        due_s = now_s + STAMP_TOLERANCE_S
+        if not pending or pending[0].sample_s > due_s:
+            return
+        k = 1
+        while k < len(pending) and pending[k].sample_s <= due_s:
+            k += 1
+        self._setpoint = pending[k - 1]
+        self.setpoint_changed = True
+        del pending[:k]
 
     def check_setpoint(self, position: Vec3 | None, velocity: Vec3 | None, acceleration: Vec3 | None) -> str | None:
         """Why a position-target setpoint is refused (``None`` if it is acceptable)."""
@@ -382,8 +430,8 @@ class Commander:
         return None
 
     def _setpoint_fresh(self) -> bool:
-        sp = self._setpoint
-        return sp is not None and self._now_s - sp.received_s <= self.params.offboard_loss_timeout_s
+        rx = self._setpoint_rx_s
+        return rx is not None and self._now_s - rx <= self.params.offboard_loss_timeout_s
 
     # -- the control target ----------------------------------------------------------------
 
@@ -401,6 +449,8 @@ class Commander:
         self._failsafes(now_s)
         if not self.armed:
             return None
+        if self._pending and self._pending[0].sample_s <= now_s + STAMP_TOLERANCE_S:
+            self._promote_due(now_s)
         mode = self.mode
         if mode is Mode.OFFBOARD:
             sp = self._setpoint
