@@ -622,3 +622,36 @@ def test_every_setpoint_controller_recovers_an_offset_at_any_heading(name, yaw_r
     # measured at yaw 0: every controller is within 2.5 cm of the setpoint after 4 s of a 0.62 m
     # offset (pd's slow position pole is the slowest); the heading must not matter
     assert err[result.t_s >= 4.0].max() < 0.025, name
+
+
+@pytest.mark.parametrize("name", ["pd", "luukkonen-pd", "lqr", "se3", "tvlqr", "mpc", "nmpc", "feedback-linearization"])
+def test_every_service_controller_flies_a_yaw_rate_setpoint(name):
+    """A yaw-rate setpoint as the service builds it (type_mask ignores yaw: the reference
+    yaw is the vehicle's own, re-read every tick, plus a yaw rate): hovering, each
+    controller the service offers turns at the commanded 1 rad/s within 1.5 s and holds its
+    position. Measured: 0.98 rad/s (pd, its yaw loop is the slowest), 1.000 for the rest;
+    the held-reference MPCs had kept the yaw still until their reference advanced with r."""
+    import importlib.util
+    import math
+
+    from flightctl.flight import build_pipeline, load_setup
+    from sim_bridge.plant import Quadrotor
+    from sim_bridge.rotation import quat_to_euler
+
+    if name == "nmpc" and importlib.util.find_spec("casadi") is None:
+        pytest.skip("CasADi (the nmpc extra) is not installed")
+    setup = load_setup(overrides=["nmpc.solve_time_budget_s=1.0", "mpc.solve_time_budget_s=1.0"])
+    pipeline = build_pipeline(name, setup.airframe, setup.params, None)
+    plant = Quadrotor(setup.airframe, dt_s=1e-3, ground_z_m=None)
+    plant.reset(position_m=(0.0, 0.0, 1.0), attitude_q=(1.0, 0.0, 0.0, 0.0))
+    pipeline.reset()
+    for k in range(750):  # 1.5 s at 500 Hz
+        x = plant.state_vector()
+        state = VehicleState(x[0:3], x[3:6], x[6:10], x[10:13])
+        ref = Reference((0.0, 0.0, 1.0), yaw_rad=quat_to_euler(state.attitude_q)[2], yaw_rate_rad_s=1.0)
+        command = pipeline.step(k * 0.002, state, ref)
+        for _ in range(2):
+            plant.step(command.rotor_speed_rad_s)
+    x = plant.state_vector()
+    assert x[12] == pytest.approx(1.0, abs=0.05)  # body yaw rate (level: the world yaw rate)
+    assert math.dist(x[0:3], (0.0, 0.0, 1.0)) < 0.005

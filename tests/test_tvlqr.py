@@ -488,9 +488,9 @@ def test_a_held_setpoint_flies_the_recursions_limit_the_schedule_reaches_on_a_lo
 
 def test_a_tilted_setpoint_is_flown_with_the_gain_designed_at_its_tilt():
     """A setpoint asking 20 deg of tilt (x acceleration g tan 20 deg): the gain is the DARE
-    gain of the model linearised at that tilt and thrust, which differs from the hover gain
-    by 38 % of its largest entry (measured), and it is designed once for as long as the
-    setpoint stays in its grid cell."""
+    gain of the model linearised at that tilt and thrust, whose translational part differs
+    from the hover schedule's by 27 % of its largest entry (measured), and it is designed
+    once for as long as the setpoint stays in its grid cell."""
     ctrl = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
     accel = (AF.gravity_m_s2 * np.tan(np.radians(20.0)), 0.0, 0.0)
     state = VehicleState((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), quat_from_euler(0.0, np.radians(20.0), 0.0), (0.0, 0.0, 0.0))
@@ -498,10 +498,67 @@ def test_a_tilted_setpoint_is_flown_with_the_gain_designed_at_its_tilt():
         ctrl.update(0.002 * k, state, Reference((0.001 * k, 0.0, 1.0), (0.0, 0.0, 0.0), accel))
     assert ctrl.held_designs == 1
     ((cell, gains),) = ctrl._held_gains.items()
-    assert cell[1] == round(np.radians(20.0) / 0.02) and cell[0] == cell[2] == 0
+    assert cell[:2] == (0, round(np.radians(20.0) / 0.02))
     hover_k = np.array(TVLQR(AF, Hover(), Q_DIAG, DEFAULT_R_DIAG, duration_s=20.0)._gains[0][0])
     tilted = np.array(gains[0])  # the translational columns, rows T, roll, pitch, yaw torque
-    assert np.abs(tilted - hover_k).max() > 0.25 * np.abs(hover_k).max()
+    assert np.abs(tilted - hover_k).max() > 0.2 * np.abs(hover_k).max()
+
+
+def _turned(psi: float, v):
+    c, s = np.cos(psi), np.sin(psi)
+    return (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+
+
+@pytest.mark.parametrize("psi_deg", [90.0, 179.9, -179.9, 37.0])
+def test_the_held_gain_turns_with_the_reference_yaw(psi_deg):
+    """The model is symmetric about the vertical: a situation turned by psi about z (state,
+    setpoint and yaw together) gets the same body wrench as at yaw 0, from the one gain
+    designed at yaw 0 (also across +-180 deg, which used to be two grid cells)."""
+    psi = np.radians(psi_deg)
+    accel = (1.2, -0.7, 0.3)  # a tilted operating point
+    pos, vel, rates = (0.05, -0.03, 1.02), (0.2, 0.1, -0.05), (0.1, -0.2, 0.3)
+    q0 = quat_from_euler(0.03, 0.1, 0.05)
+    base = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+    a = base.update(0.0, VehicleState(pos, vel, q0, rates), Reference((0.0, 0.0, 1.0), (0.1, 0.0, 0.0), accel))
+    turned = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+    qz = (np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2))
+    from sim_bridge.rotation import quat_multiply
+
+    b = turned.update(0.0, VehicleState(_turned(psi, pos), _turned(psi, vel), quat_multiply(qz, q0), rates),
+                      Reference((0.0, 0.0, 1.0), _turned(psi, (0.1, 0.0, 0.0)), _turned(psi, accel), yaw_rad=psi))
+    assert turned.held_designs == base.held_designs == 1
+    assert b.thrust_n == pytest.approx(a.thrust_n, rel=1e-9)
+    np.testing.assert_allclose(b.torque_n_m, a.torque_n_m, rtol=1e-7, atol=1e-12)
+
+
+def test_a_yaw_turn_designs_no_new_gain_and_a_failed_design_flies_the_hover_lqr(monkeypatch):
+    """A whole yaw turn of a hover setpoint (a yaw-rate command, as the service streams it)
+    stays in one grid cell: one design, not one per 0.02 rad of yaw. A grid point with no
+    stabilising solution is flown by the hover LQR itself (in its own heading frame; the
+    hover gain applied to world-frame errors pushed a vehicle facing west away)."""
+    ctrl = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+    state = VehicleState((0.1, 0.0, 1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    for k in range(400):
+        psi = -np.pi + 2 * np.pi * k / 400
+        ctrl.update(0.002 * k, state, Reference((0.0, 0.0, 1.0), yaw_rad=psi, yaw_rate_rad_s=1.0))
+    assert ctrl.held_designs == 1
+
+    failing = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
+
+    def no_solution(cell):
+        raise np.linalg.LinAlgError("no stabilising solution")
+
+    monkeypatch.setattr(failing, "_held_design", no_solution)
+    facing_west = VehicleState((0.1, 0.0, 1.0), (0.0, 0.0, 0.0), quat_from_euler(0.0, 0.0, np.pi), (0.0, 0.0, 0.0))
+    ref = Reference((0.0, 0.0, 1.0), yaw_rad=np.pi)
+    got = failing.update(0.0, facing_west, ref)
+    expected = failing.hover.update(0.0, facing_west, ref)
+    assert failing.held_design_failures == 1
+    assert got == expected and expected.torque_n_m[1] != 0.0  # the hover LQR's tick, which corrects the offset
+    # a non-finite reference (the commander refuses such setpoints first) is the hover LQR's
+    # tick too, rather than an exception from the grid's rounding
+    bad = Reference((0.0, 0.0, 1.0), acceleration_m_s2=(np.nan, 0.0, 0.0))
+    assert repr(ctrl.update(1.0, state, bad)) == repr(ctrl.hover.update(1.0, state, bad))
 
 
 @pytest.mark.parametrize("offset_m", [0.5, 2.0])

@@ -852,7 +852,8 @@ class MPC:
 
     def _held_reference(self, reference: Reference):
         """The held reference: attitude and thrust from the reference acceleration and yaw,
-        zero Euler rates, position advancing with the reference velocity (the acceleration is
+        the yaw advancing at the reference yaw rate (zero roll and pitch rates), position
+        advancing with the reference velocity (the acceleration is
         feed-forward: the model is ``x' = f(x, u) - a_ref``, so the held point is an
         equilibrium and the defect vanishes). Returns ``z0, z1`` (the reference now and a
         step later), the per-rotor reference thrusts and the knot values."""
@@ -868,8 +869,9 @@ class MPC:
         u0 = np.array((thrust, 0.0, 0.0, 0.0))
         f0 = self._alloc_inv @ u0
         tail = tuple(float(v) for v in f0) if self.lag else ()
-        z0 = (px, py, pz, roll, pitch, yaw, vx, vy, vz, 0.0, 0.0, 0.0, *tail)
-        z1 = (px + vx * dt, py + vy * dt, pz + vz * dt, roll, pitch, yaw, vx, vy, vz, 0.0, 0.0, 0.0, *tail)
+        r = reference.yaw_rate_rad_s  # a yaw-rate setpoint: the yaw advances, the thrust axis held
+        z0 = (px, py, pz, roll, pitch, yaw, vx, vy, vz, 0.0, 0.0, r, *tail)
+        z1 = (px + vx * dt, py + vy * dt, pz + vz * dt, roll, pitch, yaw + r * dt, vx, vy, vz, 0.0, 0.0, r, *tail)
         key = self._held_key
         if (
             key is None

@@ -456,23 +456,34 @@ class NMPC:
     def _held_reference(self, reference: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Setpoint mode (no known trajectory: the service): the reference held over the
         horizon, as the LTV MPC holds it. Attitude and rotor thrusts from the reference
-        acceleration and yaw, zero body rates, the position advancing with the reference
-        velocity; the whole reference acceleration is the model's offset ``da``, so the held
+        acceleration and yaw, the yaw advancing with the reference yaw rate, the position
+        advancing with the reference velocity; the whole reference acceleration is the model's offset ``da``, so the held
         point is an equilibrium. Returns the knots ``z_ref`` (N+1, 17), ``f_ref`` (N, 4), ``da``."""
         af = self.airframe
         m, g = af.mass_kg, af.gravity_m_s2
         ax, ay, az = reference.acceleration_m_s2
         fz = max(m * (az + g), 0.1 * m * g)  # the thrust keeps 10 % of the weight upward (lqr.py)
-        b1, b2, b3, thrust = desired_axes(m * ax, m * ay, fz, reference.yaw_rad)
-        q = matrix_to_quat(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
-        f0 = self._alloc_inv @ np.array((thrust, 0.0, 0.0, 0.0))
         v = np.asarray(reference.velocity_m_s or (0.0, 0.0, 0.0), dtype=float)
         k = np.arange(self.horizon + 1)[:, None] * self.dt_s
         z_ref = np.empty((self.horizon + 1, NX))
         z_ref[:, 0:3] = np.asarray(reference.position_m, dtype=float) + k * v
-        z_ref[:, 3:7] = q
         z_ref[:, 7:10] = v
-        z_ref[:, 10:13] = 0.0
+        # The yaw advances with the reference yaw rate r (a yaw-rate setpoint), the thrust
+        # axis held: the body turns at r about the world vertical, body rates R^T (0, 0, r).
+        r = reference.yaw_rate_rad_s
+        thrust = 0.0
+        for i in range(self.horizon + 1):
+            b1, b2, b3, thrust = desired_axes(m * ax, m * ay, fz, reference.yaw_rad + r * i * self.dt_s)
+            z_ref[i, 3:7] = matrix_to_quat(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
+            z_ref[i, 10:13] = r * b1[2], r * b2[2], r * b3[2]
+            if r == 0.0:
+                z_ref[1:, 3:7] = z_ref[0, 3:7]
+                z_ref[1:, 10:13] = 0.0
+                break
+        for i in range(1, self.horizon + 1):  # one hemisphere along the knots
+            if z_ref[i, 3:7] @ z_ref[i - 1, 3:7] < 0.0:
+                z_ref[i, 3:7] = -z_ref[i, 3:7]
+        f0 = self._alloc_inv @ np.array((thrust, 0.0, 0.0, 0.0))
         z_ref[:, 13:17] = f0
         return z_ref, np.broadcast_to(f0, (self.horizon, 4)), np.array((ax, ay, az), dtype=float)
 

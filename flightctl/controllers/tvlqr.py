@@ -98,10 +98,12 @@ _SCHEDULE_TOLERANCE_SQ = SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M
 #: (attitude, rad, and thrust, a fraction of the weight), and how many designs are kept.
 #: A reference is at most half a cell from its grid point: measured 0.7 % of the gain's
 #: largest entry at the circle helix's 2.3 deg tilt and 1.3 % at 20 deg, where the gain
-#: differs from hover's by 2.9 % and 38 %; half a thrust cell moves it by 0.01-0.1 %.
+#: differs from hover's by 2.9 % and 38 %; half a thrust cell (5 % of the weight) moves it
+#: by 0.05 % at small tilt and 0.55 % at 20 deg. Yaw is not a coordinate (see TVLQR._update_held).
 HELD_GRID_RAD = 0.02
-HELD_GRID_THRUST = 0.02
+HELD_GRID_THRUST = 0.1
 HELD_CACHE_SIZE = 4096
+_MISSING = object()
 
 
 # --- the model ---------------------------------------------------------------------------
@@ -729,51 +731,80 @@ class TVLQR:
         """The reference held: its flat state is the nominal (an equilibrium of the model with
         the reference acceleration as feed-forward, as the LTV MPC holds a setpoint), and
         the gain is the backward recursion's limit about it, the DARE gain of the model
-        linearised there. Gains are scheduled on a grid of operating points (``HELD_GRID_RAD``
-        of attitude, ``HELD_GRID_THRUST`` of hover thrust), each designed once (~1 ms) the
-        first time it is flown and kept (at most ``HELD_CACHE_SIZE``)."""
+        linearised there.
+
+        The model is symmetric about the vertical, so the gain at yaw ``psi`` is the gain at
+        yaw 0 turned by ``psi``: state and reference are turned into the reference's heading
+        frame, where the operating point is the reference's roll, pitch and thrust alone.
+        Gains are scheduled on a grid of those (``HELD_GRID_RAD``, ``HELD_GRID_THRUST`` of the
+        weight), each designed the first time it is flown (a DARE, ~3 ms here: that tick is
+        late, once per grid point) and kept (at most ``HELD_CACHE_SIZE``). A reference that is
+        not finite, or a grid point with no stabilising solution, is the hover LQR's tick."""
+        hover = self.hover
         if reference.position_m is None:
-            return self.hover.update(t_s, state, reference)
+            return hover.update(t_s, state, reference)
+        psi = reference.yaw_rad
+        if not (math.isfinite(psi) and all(math.isfinite(v) for v in reference.acceleration_m_s2)):
+            return hover.update(t_s, state, reference)
+        # world -> heading frame: a rotation by -psi about z (quaternion q_z(-psi) q)
+        c, s = math.cos(psi), math.sin(psi)
+        ch, sh = math.cos(0.5 * psi), math.sin(0.5 * psi)
+
+        def turn(v):
+            return None if v is None else (c * v[0] + s * v[1], c * v[1] - s * v[0], v[2])
+
+        w, x, y, z = state.attitude_q
+        state_h = VehicleState(turn(state.position_m), turn(state.velocity_m_s),
+                               (ch * w + sh * z, ch * x + sh * y, ch * y - sh * x, ch * z - sh * w),
+                               state.body_rate_rad_s)
+        acceleration = turn(reference.acceleration_m_s2)
+        reference_h = Reference(turn(reference.position_m), turn(reference.velocity_m_s), acceleration,
+                                turn(reference.jerk_m_s3), turn(reference.snap_m_s4), 0.0,
+                                reference.yaw_rate_rad_s, reference.yaw_accel_rad_s2)
         af = self.airframe
-        ax, ay, az = acceleration = reference.acceleration_m_s2
-        # The flat state of lqr.py: attitude from the acceleration and yaw, Euler rates from
-        # the jerk (zero for a MAVLink setpoint, which has none) and the yaw rate.
+        # The flat state of lqr.py: attitude from the acceleration (yaw 0 here), Euler rates
+        # from the jerk (zero for a MAVLink setpoint, which has none) and the yaw rate.
         thrust, _, roll, pitch, yaw, droll, dpitch, dyaw = _flat_reference_state(
-            af.mass_kg, af.gravity_m_s2, 0.1 * af.weight_n, acceleration, reference.jerk_m_s3,
-            reference.yaw_rad, reference.yaw_rate_rad_s)
-        px, py, pz = reference.position_m
-        vx, vy, vz = reference.velocity_m_s or (0.0, 0.0, 0.0)
+            af.mass_kg, af.gravity_m_s2, 0.1 * af.weight_n, acceleration, reference_h.jerk_m_s3,
+            0.0, reference.yaw_rate_rad_s)
+        px, py, pz = reference_h.position_m
+        vx, vy, vz = reference_h.velocity_m_s or (0.0, 0.0, 0.0)
+        ax, ay, az = acceleration
         sample = (px, py, pz, roll, pitch, yaw, vx, vy, vz, droll, dpitch, dyaw,
                   thrust, 0.0, 0.0, 0.0, ax, ay, az, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        cell = (round(roll / HELD_GRID_RAD), round(pitch / HELD_GRID_RAD), round(yaw / HELD_GRID_RAD),
+        cell = (round(roll / HELD_GRID_RAD), round(pitch / HELD_GRID_RAD),
                 round(thrust / (HELD_GRID_THRUST * af.weight_n)))
-        gains = self._held_gains.get(cell)
-        if gains is None:
+        gains = self._held_gains.get(cell, _MISSING)
+        if gains is _MISSING:
             try:
                 gains = self._held_design(cell)
-            except (np.linalg.LinAlgError, ValueError):  # no stabilising solution there: the hover gain
+            except (np.linalg.LinAlgError, ValueError):  # no stabilising solution there
                 self.held_design_failures += 1
-                gains = self._gain_entry(self.hover.gain_matrix)
+                gains = None
             self._held_gains[cell] = gains
             if len(self._held_gains) > HELD_CACHE_SIZE:
                 del self._held_gains[next(iter(self._held_gains))]  # the oldest
-        return self._track(t_s, state, reference, 0.0, sample, sample, gains)
+        if gains is None:
+            return hover.update(t_s, state, reference)
+        return self._track(t_s, state_h, reference_h, 0.0, sample, sample, gains)
 
-    def _held_design(self, cell: tuple[int, int, int, int]) -> tuple:
+    def _held_design(self, cell: tuple[int, int, int]) -> tuple:
         """The DARE gain (``Q dt, R dt`` at the schedule rate, as the recursion) of the model
-        linearised at the grid point ``cell``: attitude and thrust of the cell's centre, at rest."""
+        linearised at the grid point ``cell``: the roll, pitch and thrust of the cell's
+        centre, yaw 0, at rest."""
         import scipy.linalg
 
-        roll, pitch, yaw = (c * HELD_GRID_RAD for c in cell[:3])
         x0 = np.zeros((1, 12))
-        x0[0, 3:6] = roll, pitch, yaw
-        u0 = np.array([[cell[3] * HELD_GRID_THRUST * self.airframe.weight_n, 0.0, 0.0, 0.0]])
+        x0[0, 3:5] = cell[0] * HELD_GRID_RAD, cell[1] * HELD_GRID_RAD
+        u0 = np.array([[cell[2] * HELD_GRID_THRUST * self.airframe.weight_n, 0.0, 0.0, 0.0]])
         a, b = linearize(self.airframe, x0, u0)
         ad, bd = discretize(a, b, 1.0 / self.rate_hz)
         dt = 1.0 / self.rate_hz
         qd, rd = self._q * dt, self._r * dt
         p = scipy.linalg.solve_discrete_are(ad[0], bd[0], qd, rd)
         k = np.linalg.solve(rd + bd[0].T @ p @ bd[0], bd[0].T @ p @ ad[0])
+        if not np.all(np.isfinite(k)):
+            raise ValueError("the DARE gain is not finite")
         self.held_designs += 1
         return self._gain_entry(k)
 
