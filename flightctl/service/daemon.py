@@ -803,9 +803,11 @@ class Daemon:
         sim = asyncio.create_task(self.sim_link())
         beat = asyncio.create_task(self.wall_heartbeat())
         if not o.lockstep:
-            sys.setswitchinterval(0.0002)  # the ticker thread's handoff should not wait 5 ms for the GIL
+            # A thread holding the GIL when the timer fires (an off-tick design in the executor)
+            # must hand it over within the ticker's spin lead (0.1 ms), not CPython's 5 ms.
+            sys.setswitchinterval(0.00005)
             if o.rt_priority:
-                set_realtime_priority(o.rt_priority)  # before the ticker thread starts: it inherits it
+                set_realtime_priority(o.rt_priority)  # the loop's thread, which the timerfd wakes; threads started later inherit it
             self._ticker = PreciseTicker(1.0 / self.attitude_stats.period_s, loop, self.on_realtime_tick,
                                          self.attitude_stats)
             self._ticker.start()
@@ -839,9 +841,9 @@ def set_realtime_priority(priority: int) -> bool:
     """SCHED_FIFO at ``priority`` for the calling thread (and the threads it starts after).
 
     What bounds the real-time loop's lateness tail on a shared machine is the scheduler, not
-    the tick: with both cores loaded, the ticker alone (an empty tick) measured p99 2-77 ms
-    and hundreds of missed ticks in 10 s at the normal priority, and p99 84-187 us with none
-    missed at SCHED_FIFO 10 (``benchmarks/bench_realtime.py``). The kernel's real-time
+    the tick: with both cores loaded, the daemon's loop measured p99 1.2 ms and 1.5 % missed
+    at the normal priority, and p99 34 us with none missed at SCHED_FIFO 10
+    (``benchmarks/bench_realtime.py``, load 4-5). The kernel's real-time
     throttling (95 % of each second by default) still bounds what a runaway loop can take.
     The log writer sets itself SCHED_IDLE, as before. Returns False (and says so) if the
     system refuses."""

@@ -106,11 +106,10 @@ class _TimerFd:
             raise OSError(ctypes.get_errno(), "timerfd_create failed")
         self.fd = fd
 
-    def arm(self, first_s: float, period_s: float) -> None:
-        """Expire at ``first_s`` (absolute, on CLOCK_MONOTONIC) and every ``period_s`` after."""
+    def arm_ns(self, first_ns: int, period_ns: int) -> None:
+        """Expire at ``first_ns`` (absolute, on CLOCK_MONOTONIC) and every ``period_ns`` after."""
         spec = self._Itimerspec()
-        for field, value in (("it_interval", period_s), ("it_value", first_s)):
-            ns = round(value * 1e9)
+        for field, ns in (("it_interval", period_ns), ("it_value", first_ns)):
             getattr(spec, field)[0], getattr(spec, field)[1] = divmod(ns, 1_000_000_000)
         if self._libc.timerfd_settime(self.fd, self._TFD_TIMER_ABSTIME, ctypes.byref(spec), None) != 0:
             raise OSError(ctypes.get_errno(), "timerfd_settime failed")
@@ -151,16 +150,22 @@ class PreciseTicker:
         self.mode = "timerfd" if self._timer is not None else "thread"
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="flightctl-ticker", daemon=True)
-        self._start_s = 0.0
+        # The timerfd's grid in whole nanoseconds, and the deadlines computed on the same
+        # integers: a period that is not a whole number of ns would otherwise drift against
+        # the kernel's grid (0.5 ns a tick, eating the spin lead within minutes).
+        self._period_ns = round(self.period_s * 1e9)
+        self._lead_ns = round(self.spin_lead_s * 1e9)
+        self._start_ns = 0
         self._k = 0
 
     def start(self) -> None:
         if self._timer is None:
             self._thread.start()
             return
-        self._start_s = time.perf_counter()
+        self._start_ns = time.perf_counter_ns()
         self._k = 0
-        self._timer.arm(self._start_s + self.period_s - self.spin_lead_s, self.period_s)
+        first_ns = self._start_ns + self._period_ns - self._lead_ns
+        self._timer.arm_ns(first_ns, self._period_ns)
         self.loop.add_reader(self._timer.fd, self._on_timer)
 
     def stop(self) -> None:
@@ -188,11 +193,11 @@ class PreciseTicker:
         if n > 1:
             self.stats.miss(n - 1)
         self._k += n
-        deadline = self._start_s + self._k * self.period_s
-        clock = time.perf_counter
-        while clock() < deadline:
+        deadline_ns = self._start_ns + self._k * self._period_ns
+        clock_ns = time.perf_counter_ns
+        while clock_ns() < deadline_ns:
             pass
-        self.on_tick(deadline)
+        self.on_tick(deadline_ns * 1e-9)
 
     def _run(self) -> None:
         """The thread design (no timerfd): sleep to each deadline, hand the tick to the loop."""
