@@ -35,6 +35,7 @@ as PX4 does: an echo under a name that does not exist would make a ground statio
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import struct
 from dataclasses import dataclass, replace
@@ -436,6 +437,10 @@ class ParameterService:
                 self._apply_rates(params)
             d.pipeline = self._carry_over(d.pipeline, new_pipeline)
             d.options.controller = controller
+            # What the new design built (and any solver it imported) joins the start-up heap
+            # out of the collector's reach (sim_bridge.eventloop.freeze_startup_heap); no
+            # collection here, on the loop's thread.
+            gc.freeze()
 
         if controller not in DESIGNED_OFF_TICK:
             commit(pipeline)
