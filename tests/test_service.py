@@ -215,7 +215,7 @@ def test_mavlink_flight_agrees_with_in_process_flight(controller):
     mm (+0.7 %) when helix time 0 falls on an odd millisecond, between 500 Hz ticks (the
     daemon's time_boot_ms reads 1 ms low for about 3 ms in 10, int() of a float clock, and
     the client may start its grid from such a stamp). 30 of 30 runs were one or the other, at
-    load averages 1.0-2.9, two stacks flying at once in 20 of them.
+    load averages 0.8-2.9, two stacks flying at once in 20 of them (26 and 4).
 
     It was bimodal, 16.1-16.5 mm and 17.4-17.5 mm one run in four, while each sample went out
     at the time it describes and the daemon flew the one before until it landed: across the
