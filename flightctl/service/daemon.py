@@ -272,11 +272,14 @@ class Daemon:
     # -- time and state ------------------------------------------------------------------------
 
     def time_boot_ms(self) -> int:
-        return int(self.now_s * 1000.0)
+        # from the integer vehicle clock: int(now_s * 1000) read 1 ms low for ~29 % of
+        # milliseconds (a float clock), which moved a client's samples across the helix's
+        # velocity step at T (the bimodal MAVLink-vs-in-process agreement)
+        return self.boot_us // 1000
 
     def log_time_ns(self) -> int:
         """The flight log's clock: sim time in lockstep, wall time in real time."""
-        return int(self.now_s * 1e9) if self.options.lockstep else time.time_ns()
+        return self.boot_us * 1000 if self.options.lockstep else time.time_ns()
 
     def on_odometry(self, msg) -> None:
         """One physics step of the simulator: state in, control tick if due, actuators out."""
@@ -357,6 +360,9 @@ class Daemon:
 
     def control_tick(self, state: VehicleState) -> None:
         target = self.commander.target(self.now_s)
+        if self.commander.setpoint_changed:  # arrived for now, or a sample stamped ahead came due
+            self.commander.setpoint_changed = False
+            self.pipeline.new_setpoint()  # a decimated position loop (pd's) runs at this tick
         if target is None:
             self.pipeline.reset()
             self.pipeline.lag.reset((0.0, 0.0, 0.0, 0.0))  # the rotors are stopped
@@ -591,7 +597,6 @@ class Daemon:
             self.statustext(SEVERITY_WARNING, str(exc), link=link)
             return
         self.commander.offboard_reference(reference, msg.time_boot_ms * 1e-3)
-        self.pipeline.new_setpoint()  # a decimated position loop runs at the next tick
 
     def on_attitude_target(self, link: Link, msg) -> None:
         try:
