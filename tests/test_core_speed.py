@@ -111,7 +111,7 @@ def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers
         b1, b2, b3, f_norm = desired_axes(m * acceleration[0], m * acceleration[1], fz, yaw_rad)
         rates = jerk_body_rates(jerk, yaw_rate, b1, b2, b3, f_norm, m)
         angles = euler_angles_of_axes(b1, b2, b3)
-        expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates))
+        expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates), b3[0], b3[1])
         assert _flat_reference_state(m, g, min_force_z_n, acceleration, jerk, yaw_rad, yaw_rate) == expected
 
 

@@ -453,7 +453,7 @@ def test_constant_rate_circle_is_decided_by_its_velocity_steps(tau_s):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="measured 2.53e-3 vs 1.83e-3 m (0.005 s) and 6.30e-3 vs 4.36e-3 m (0.072 s) with the "
+    reason="measured 2.53e-3 vs 1.79e-3 m (0.005 s) and 6.30e-3 vs 4.34e-3 m (0.072 s) with the "
     "shipped Q: on the tilted legs the exact linearisation lets roll/pitch act on z, and "
     "Q_z = 16 Q_x,y makes the optimal gain trade horizontal error for vertical (roll torque "
     "per m of z error 2.4x that per m of y error); the unmodelled thrust lag keeps making z "

@@ -97,7 +97,7 @@ class LQR:
                 af.mass_kg, af.gravity_m_s2, self._min_force_z_n, acceleration, jerk, heading, yaw_rate
             )
             self._cached_key = (acceleration, jerk, heading, yaw_rate)
-        f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r = self._cached_nominal
+        f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r, b3x_r, b3y_r = self._cached_nominal
         # euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
         roll = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
         sin_pitch = 2.0 * (qw * qy - qz * qx)
@@ -129,19 +129,16 @@ class LQR:
         # the same holds in the vehicle's own heading frame (Z-Y-X Euler roll and pitch are
         # about its axes), so the horizontal errors are expressed there: in the reference's
         # heading frame a vehicle facing north flew away, and one still turning towards a new
-        # yaw first flew away from its target. The reference tilt, computed in the
-        # reference's heading frame, is turned into the vehicle's too.
+        # yaw first flew away from its target. The reference tilt is taken in the vehicle's
+        # heading frame too: the roll and pitch that, at the vehicle's yaw, put the body z
+        # axis on the reference thrust axis b3 (Rz(yaw) Ry(pitch) Rx(roll) e3 = b3).
         c, s = cos(yaw), sin(yaw)
         ex, ey = c * ex + s * ey, c * ey - s * ex
         evx, evy = c * evx + s * evy, c * evy - s * evx
-        if (roll_r != 0.0 or pitch_r != 0.0) and yaw != heading:
-            d = yaw - heading
-            cd, sd = cos(d), sin(d)
-            cpr = cos(pitch_r)
-            tx, ty, tz = sin(pitch_r) * cos(roll_r), -sin(roll_r), cpr * cos(roll_r)  # thrust axis, ref heading frame
-            tx, ty = cd * tx + sd * ty, cd * ty - sd * tx
+        if (roll_r != 0.0 or pitch_r != 0.0) and yaw != yaw_r:
+            tx, ty = c * b3x_r + s * b3y_r, c * b3y_r - s * b3x_r  # b3 in the vehicle's heading frame
             roll_r = -asin(-1.0 if ty < -1.0 else 1.0 if ty > 1.0 else ty)
-            pitch_r = atan2(tx, tz)
+            pitch_r = atan2(tx, cos_tilt_ref)
         # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
         # (sim_bridge.rotation.wrap_pi, (a + pi) % 2 pi - pi, written out).
         e_roll = roll - roll_r + _PI
@@ -211,9 +208,9 @@ class LQR:
 def _flat_reference_state(
     mass_kg: float, gravity_m_s2: float, min_force_z_n: float, acceleration_m_s2: Vec3, jerk_m_s3: Vec3,
     yaw_rad: float, yaw_rate_rad_s: float,
-) -> tuple[float, float, float, float, float, float, float, float]:
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
     """The flat reference state of one reference: ``(|F|, b3_z, roll, pitch, yaw, roll',
-    pitch', yaw')``.
+    pitch', yaw', b3_x, b3_y)`` (``b3`` the thrust axis, world frame).
 
     The composition ``desired_axes -> jerk_body_rates -> euler_angles_of_axes ->
     euler_rates`` (flightctl.controllers.base) written out in one pass, operation for
@@ -255,7 +252,7 @@ def _flat_reference_state(
         cp = 1e-6 if cp >= 0.0 else -1e-6
     tp = sin(pitch) / cp
     qs_rc = q * sr + r * cr
-    return (f_norm, b3z, roll, pitch, yaw, p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
+    return (f_norm, b3z, roll, pitch, yaw, p + qs_rc * tp, q * cr - r * sr, qs_rc / cp, b3x, b3y)
 
 
 _BLOCK_ENTRIES = ((0, 2), (0, 8), (1, 1), (1, 7), (1, 3), (1, 9), (2, 0), (2, 6), (2, 4), (2, 10), (3, 5), (3, 11))
