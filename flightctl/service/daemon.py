@@ -243,6 +243,7 @@ class Daemon:
         self.sim_mav.robust_parsing = True
         self.links: list[Link] = []
         self.streams = {mid: [interval, 0.0] for mid, interval in DEFAULT_STREAMS.items()}
+        self._telemetry_due_s = -math.inf  # telemetry(): no stream can be due before this (vehicle s)
         self.state: VehicleState | None = None
         self.now_s = 0.0
         self.boot_us = 0  # the vehicle clock (us): monotonic across simulator reconnects
@@ -574,6 +575,7 @@ class Daemon:
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in self.streams:
             return DENIED
         stream = self.streams[int(msg_id)]
+        self._telemetry_due_s = -math.inf  # the streams' schedule is looked at again at the next step
         if interval_us == 0:
             stream[0] = DEFAULT_STREAMS[int(msg_id)]
         elif interval_us < 0:
@@ -655,14 +657,20 @@ class Daemon:
 
     def telemetry(self) -> None:
         now = self.now_s
+        if now < self._telemetry_due_s:  # no stream is due (9 sensor steps in 10 at 50 Hz streams)
+            return
         builders = None
+        due = math.inf
         for mid, stream in self.streams.items():
             interval, last = stream
             if now - last >= interval - 1e-9:
-                stream[1] = now
-                if builders is None:  # only when a stream is due (most sensor steps send nothing)
+                stream[1] = last = now
+                if builders is None:
                     builders = self._builders()
                 self.send_message(mid, builders=builders)
+            due = min(due, last + interval)
+        # the earliest time a stream can be due, less a microsecond: the test above decides
+        self._telemetry_due_s = due - 1e-6
 
     def send_message(self, mid: int, link: Link | None = None, builders=None) -> bool:
         """Send message ``mid`` now (to one link or all); False if it is not one we send."""
