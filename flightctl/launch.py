@@ -39,6 +39,7 @@ class Processes:
     daemon: subprocess.Popen
     ports: Ports
     output: dict[str, list[str]] = field(default_factory=dict)
+    cpu: int | None = None  # lockstep: the CPU both run on (colocate_lockstep), None: unpinned
 
     def running(self) -> bool:
         return self.sim.poll() is None and self.daemon.poll() is None
@@ -89,6 +90,35 @@ def _wait_line(proc: subprocess.Popen, lines: list[str], needle: str, timeout_s:
     raise TimeoutError(f"no {needle!r} within {timeout_s} s:\n{''.join(lines[-20:])}")
 
 
+def colocate_lockstep(sim_pid: int, daemon_pid: int) -> int | None:
+    """Lockstep: put the simulator and the daemon on one CPU, and the daemon's children (the
+    log writer) on the others; the CPU used, or None if there is only one.
+
+    In lockstep the two take turns, so they never need two cores at once, and a hand-off
+    between them is a wake-up on the same core instead of a cross-core one, which on this
+    virtual machine costs more than the work it wakes up for. Measured (lqr, 15 s hover,
+    alternating): 8.9-11.4x against 6.0-9.9x unpinned without the log, 7.0-7.8x against
+    5.9-6.9x with it; on two different cores, 5.3-6.6x. Threads the daemon starts later
+    inherit its CPU."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return None
+    if len(cpus) < 2:
+        return None
+    cpu, others = cpus[-1], set(cpus[:-1])
+    try:
+        os.sched_setaffinity(sim_pid, {cpu})
+        os.sched_setaffinity(daemon_pid, {cpu})
+        with open(f"/proc/{daemon_pid}/task/{daemon_pid}/children") as f:
+            children = [int(c) for c in f.read().split()]
+        for child in children:
+            os.sched_setaffinity(child, others)
+    except OSError:  # a process gone, or affinity refused: they run where the kernel puts them
+        return None
+    return cpu
+
+
 def start_processes(
     ports: Ports,
     *,
@@ -97,8 +127,10 @@ def start_processes(
     sim_args: tuple[str, ...] = (),
     serve_args: tuple[str, ...] = (),
     echo: bool = False,
+    colocate: bool = True,
 ) -> Processes:
-    """Start the plant, then the daemon; return once the daemon is connected to it."""
+    """Start the plant, then the daemon; return once the daemon is connected to it. In
+    lockstep (and with ``colocate``) both then run on one CPU: :func:`colocate_lockstep`."""
     env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
     sim_cmd = [sys.executable, "-m", "sim_bridge", "--port", str(ports.sim), *sim_args]
     if not lockstep:
@@ -123,6 +155,8 @@ def start_processes(
     except Exception:
         procs.stop()
         raise
+    if lockstep and colocate:
+        procs.cpu = colocate_lockstep(sim.pid, daemon.pid)
     return procs
 
 
