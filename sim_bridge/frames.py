@@ -49,6 +49,15 @@ def attitude_enu_from_ned(q_ned_frd: Quat) -> Quat:
     return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
 
 
+def swap_attitude(w: float, x: float, y: float, z: float) -> Quat:
+    """:func:`attitude_ned_from_enu` (and ``_enu_from_ned``, the same map) written out for the
+    per-step fast paths: ``q_ENU_NED q q_FLU_FRD`` is a fixed signed permutation of the
+    components, times 1/sqrt(2); the same result to the bit (tests/test_frames.py)."""
+    a = _S
+    qw, qx, qy, qz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
+    return (qw, qx, qy, qz) if qw >= 0.0 else (-qw, -qx, -qy, -qz)
+
+
 def yaw_ned_from_enu(yaw_enu_rad: float) -> float:
     return wrap_pi(0.5 * math.pi - yaw_enu_rad)
 

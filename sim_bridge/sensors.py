@@ -19,7 +19,7 @@ import random
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from sim_bridge.frames import attitude_ned_from_enu, body_vector, world_vector
+from sim_bridge.frames import attitude_ned_from_enu, body_vector, swap_attitude, world_vector
 from sim_bridge.plant import PlantState
 from sim_bridge.rotation import Quat, Vec3, quat_conjugate, rotate
 
@@ -196,9 +196,6 @@ def odometry_fields(state: PlantState) -> OdometryFields:
     )
 
 
-_HALF_SQRT2 = math.sqrt(0.5)  # the components of q_ENU_NED (sim_bridge.frames)
-
-
 def sensor_step_fields(
     state: PlantState,
     specific_force_flu_m_s2: Vec3,
@@ -219,10 +216,7 @@ def sensor_step_fields(
     if noise is not None:
         gyro = noise.gyro(gyro)
         acc = noise.accel(acc)
-    a = _HALF_SQRT2
-    nw, nx, ny, nz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
-    if nw < 0.0:
-        nw, nx, ny, nz = -nw, -nx, -ny, -nz
+    nw, nx, ny, nz = swap_attitude(w, x, y, z)
     # magnetometer: R(q_ned)^T m_ned, m_ned = (mn, 0, md)
     mn, _, md = EARTH_FIELD_NED_GAUSS
     mag = (

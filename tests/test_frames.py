@@ -9,6 +9,7 @@ from sim_bridge.frames import (
     attitude_enu_from_ned,
     attitude_ned_from_enu,
     body_vector,
+    swap_attitude,
     world_vector,
     yaw_enu_from_ned,
     yaw_ned_from_enu,
@@ -61,3 +62,12 @@ def test_positive_ned_roll_is_positive_enu_roll_but_pitch_and_yaw_flip():
 def test_yaw_maps_are_inverse():
     for yaw in (-3.0, -1.0, 0.0, 0.5, 3.1):
         assert yaw_enu_from_ned(yaw_ned_from_enu(yaw)) == pytest.approx(yaw, abs=1e-12)
+
+
+def test_the_written_out_attitude_swap_is_both_maps_to_the_bit():
+    """swap_attitude (the per-step fast paths of sim_bridge.sensors and flightctl.service.edge)
+    against the quaternion products it writes out, on random attitudes of both signs."""
+    rng = np.random.default_rng(5)
+    for q in rng.normal(size=(2000, 4)):
+        q = tuple(float(v) for v in q / np.linalg.norm(q))
+        assert swap_attitude(*q) == attitude_ned_from_enu(q) == attitude_enu_from_ned(q)

@@ -9,7 +9,14 @@ from __future__ import annotations
 import math
 
 from flightctl.types import AttitudeTarget, Reference, VehicleState, fast_new
-from sim_bridge.frames import attitude_enu_from_ned, attitude_ned_from_enu, body_vector, world_vector, yaw_enu_from_ned
+from sim_bridge.frames import (
+    attitude_enu_from_ned,
+    attitude_ned_from_enu,
+    body_vector,
+    swap_attitude,
+    world_vector,
+    yaw_enu_from_ned,
+)
 from sim_bridge.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
@@ -43,9 +50,6 @@ def state_from_odometry(x: float, y: float, z: float, q: tuple[float, ...], v_fr
     )
 
 
-_HALF_SQRT2 = math.sqrt(0.5)  # the components of q_ENU_NED (sim_bridge.frames)
-
-
 def state_from_odometry_fast(x: float, y: float, z: float, q, v_frd: Vec3, rates_frd: Vec3) -> VehicleState:
     """:func:`state_from_odometry` written out, for the daemon's every sensor step: the
     normalisation, ``R(q) v`` and the NED/FRD -> ENU/FLU change (a fixed signed permutation
@@ -62,12 +66,8 @@ def state_from_odometry_fast(x: float, y: float, z: float, q, v_frd: Vec3, rates
     v_n = (1.0 - 2.0 * (yy + zz)) * vx + 2.0 * (xy - wz) * vy + 2.0 * (xz + wy) * vz
     v_e = 2.0 * (xy + wz) * vx + (1.0 - 2.0 * (xx + zz)) * vy + 2.0 * (yz - wx) * vz
     v_d = 2.0 * (xz - wy) * vx + 2.0 * (yz + wx) * vy + (1.0 - 2.0 * (xx + yy)) * vz
-    a = _HALF_SQRT2
-    ew, ex, ey, ez = -a * w - a * qz, -a * qx - a * qy, a * qy - a * qx, a * qz - a * w
-    if ew < 0.0:
-        ew, ex, ey, ez = -ew, -ex, -ey, -ez
     p, q_rate, r = rates_frd
-    return fast_new(VehicleState, ((y, x, -z), (v_e, v_n, -v_d), (ew, ex, ey, ez), (p, -q_rate, -r)))
+    return fast_new(VehicleState, ((y, x, -z), (v_e, v_n, -v_d), swap_attitude(w, qx, qy, qz), (p, -q_rate, -r)))
 
 
 def _group(values: Vec3, mask: int, bits: int, name: str) -> Vec3 | None:
