@@ -347,7 +347,7 @@ class MPC:
         state_scale = 1.0 / np.sqrt(curvature)
         input_curvature = np.diag(self._r * self.dt_s + bd_h[0].T @ self._p_final @ bd_h[0])
         input_scale = 1.0 / math.sqrt(float(np.mean(input_curvature)))
-        self._state_scale, self._input_scale = state_scale, input_scale
+        self._input_scale = input_scale
         self._value_scale = np.concatenate((state_scale[ia_c] / state_scale[ia_r], input_scale / state_scale[ib_r]))
         self._values_per_knot = n_a + n_b
         stride = nx + nu

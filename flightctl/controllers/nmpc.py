@@ -472,14 +472,12 @@ class NMPC:
         # axis held: the body turns at r about the world vertical, body rates R^T (0, 0, r).
         r = reference.yaw_rate_rad_s
         thrust = 0.0
-        for i in range(self.horizon + 1):
+        for i in range(self.horizon + 1 if r else 1):  # a held yaw: every knot is the first
             b1, b2, b3, thrust = desired_axes(m * ax, m * ay, fz, reference.yaw_rad + r * i * self.dt_s)
             z_ref[i, 3:7] = matrix_to_quat(((b1[0], b2[0], b3[0]), (b1[1], b2[1], b3[1]), (b1[2], b2[2], b3[2])))
             z_ref[i, 10:13] = r * b1[2], r * b2[2], r * b3[2]
-            if r == 0.0:
-                z_ref[1:, 3:7] = z_ref[0, 3:7]
-                z_ref[1:, 10:13] = 0.0
-                break
+        if not r:
+            z_ref[1:, 3:7], z_ref[1:, 10:13] = z_ref[0, 3:7], z_ref[0, 10:13]
         for i in range(1, self.horizon + 1):  # one hemisphere along the knots
             if z_ref[i, 3:7] @ z_ref[i - 1, 3:7] < 0.0:
                 z_ref[i, 3:7] = -z_ref[i, 3:7]

@@ -797,9 +797,8 @@ class TVLQR:
         x0 = np.zeros((1, 12))
         x0[0, 3:5] = cell[0] * HELD_GRID_RAD, cell[1] * HELD_GRID_RAD
         u0 = np.array([[cell[2] * HELD_GRID_THRUST * self.airframe.weight_n, 0.0, 0.0, 0.0]])
-        a, b = linearize(self.airframe, x0, u0)
-        ad, bd = discretize(a, b, 1.0 / self.rate_hz)
         dt = 1.0 / self.rate_hz
+        ad, bd = discretize(*linearize(self.airframe, x0, u0), dt)
         qd, rd = self._q * dt, self._r * dt
         p = scipy.linalg.solve_discrete_are(ad[0], bd[0], qd, rd)
         k = np.linalg.solve(rd + bd[0].T @ p @ bd[0], bd[0].T @ p @ ad[0])
