@@ -159,7 +159,7 @@ class PreciseTicker:
         self._k = 0
 
     def start(self) -> None:
-        if self._timer is None:
+        if self.mode == "thread":
             self._thread.start()
             return
         self._start_ns = time.perf_counter_ns()
@@ -169,9 +169,12 @@ class PreciseTicker:
         self.loop.add_reader(self._timer.fd, self._on_timer)
 
     def stop(self) -> None:
-        if self._timer is None:
+        if self.mode == "thread":
             self._stop.set()
-            self._thread.join(timeout=1.0)
+            if self._thread.is_alive():
+                self._thread.join(timeout=1.0)
+            return
+        if self._timer is None:  # stopped already
             return
         try:
             self.loop.remove_reader(self._timer.fd)
