@@ -19,7 +19,10 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
+
 from sim_bridge.airframe import Airframe
+from sim_bridge.jit import kernel
 from sim_bridge.rotation import IDENTITY_Q, Quat, Vec3, quat_to_matrix
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
@@ -68,6 +71,148 @@ class Wind:
         return (sx, sy, sz)
 
 
+# The plant's step state, one float64 array: the 17 states in derivative()'s order, then the
+# rotors' wrench at the step's start (thrust per mass, body angular accelerations; kept from
+# the previous step's end) and the collective thrust at the step's end (N).
+_STATE_SIZE = 17
+_START_WRENCH = slice(17, 21)
+_THRUST_END = 21
+_STEP_SIZE = 22
+
+
+@kernel("boolean(float64[::1], float64, float64, float64, float64, float64[::1], float64[::1])")
+def rk4_step(x, c1, c2, c3, c4, k, air):
+    """One RK4 step of the rigid body in place on ``x`` (the layout above) under rotor speed
+    commands ``c1..c4`` (rad/s; clipped to the motor's range, NaN as 0). ``k`` holds the
+    airframe constants :meth:`Quadrotor._build_rigid_body` derives, ``air`` the wind at
+    ``t``, ``t + h/2`` and ``t + h`` (9 values, zeros in still air). Returns False, leaving
+    ``x`` as it was, if the result is not finite.
+
+    The stages and both rotor wrenches are the ``wrench`` and ``rigid_body`` closures of
+    :meth:`Quadrotor._build_rigid_body` written out, operation for operation (tests hold
+    them to the bit).
+    """
+    (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass, ax_1, ax_2, ax_3, ax_4, ay_1, ay_2, ay_3, ay_4,
+     az_1, az_2, az_3, az_4, h, dh, de, w_max) = (
+        k[0], k[1], k[2], k[3], k[4], k[5], k[6] != 0.0, k[7], k[8], k[9], k[10], k[11], k[12], k[13], k[14],
+        k[15], k[16], k[17], k[18], k[19], k[20], k[21], k[22], k[23])
+    c1 = 0.0 if not c1 > 0.0 else w_max if c1 > w_max else c1
+    c2 = 0.0 if not c2 > 0.0 else w_max if c2 > w_max else c2
+    c3 = 0.0 if not c3 > 0.0 else w_max if c3 > w_max else c3
+    c4 = 0.0 if not c4 > 0.0 else w_max if c4 > w_max else c4
+    px, py, pz, vx, vy, vz, qw, qx, qy, qz = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9]
+    p, q, r, w1, w2, w3, w4 = x[10], x[11], x[12], x[13], x[14], x[15], x[16]
+    m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
+    e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
+    # Thrust per mass and angular accelerations at t (the previous step's end, kept),
+    # t + h/2 (stages 2 and 3) and t + h: wrench(m1..m4) and wrench(e1..e4).
+    a1, x1, y1, z1 = x[17], x[18], x[19], x[20]
+    f1, f2, f3, f4 = kf * m1 * m1, kf * m2 * m2, kf * m3 * m3, kf * m4 * m4
+    am = (f1 + f2 + f3 + f4) * inv_m
+    xm = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
+    ym = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
+    zm = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
+    f1, f2, f3, f4 = kf * e1 * e1, kf * e2 * e2, kf * e3 * e3, kf * e4 * e4
+    thrust_end_n = f1 + f2 + f3 + f4
+    ae = thrust_end_n * inv_m
+    xe = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
+    ye = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
+    ze = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
+    hh = 0.5 * h
+    h6 = h / 6.0
+    # The same step sizes for the quaternion, halved: the stages form 2 q' (see
+    # _build_rigid_body).
+    qh, qhh, qh6 = 0.5 * h, 0.25 * h, h / 12.0
+    # Classical RK4 stages; each stage's velocity is the position derivative. In each:
+    # the body z axis (third column of R(q)), the acceleration along it less gravity (and
+    # drag against the air), 2 q' = q * (0, w), and Euler's equations.
+    # stage 1, at t
+    b3x, b3y, b3z = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    ax1, ay1, az1 = a1 * b3x, a1 * b3y, a1 * b3z - g
+    if drag:
+        ax1 -= drag_per_mass * (vx - air[0])
+        ay1 -= drag_per_mass * (vy - air[1])
+        az1 -= drag_per_mass * (vz - air[2])
+    dw1 = -(qx * p + qy * q + qz * r)
+    dx1 = qw * p + qy * r - qz * q
+    dy1 = qw * q - qx * r + qz * p
+    dz1 = qw * r + qx * q - qy * p
+    dp1, dq1, dr1 = x1 - gyro_x * q * r, y1 - gyro_y * p * r, z1 - gyro_z * p * q
+    # stage 2, at t + h/2 along stage 1
+    vx2, vy2, vz2 = vx + hh * ax1, vy + hh * ay1, vz + hh * az1
+    sw, sx, sy, sz = qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1
+    sp, sq, sr = p + hh * dp1, q + hh * dq1, r + hh * dr1
+    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+    ax2, ay2, az2 = am * b3x, am * b3y, am * b3z - g
+    if drag:
+        ax2 -= drag_per_mass * (vx2 - air[3])
+        ay2 -= drag_per_mass * (vy2 - air[4])
+        az2 -= drag_per_mass * (vz2 - air[5])
+    dw2 = -(sx * sp + sy * sq + sz * sr)
+    dx2 = sw * sp + sy * sr - sz * sq
+    dy2 = sw * sq - sx * sr + sz * sp
+    dz2 = sw * sr + sx * sq - sy * sp
+    dp2, dq2, dr2 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+    # stage 3, at t + h/2 along stage 2
+    vx3, vy3, vz3 = vx + hh * ax2, vy + hh * ay2, vz + hh * az2
+    sw, sx, sy, sz = qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2
+    sp, sq, sr = p + hh * dp2, q + hh * dq2, r + hh * dr2
+    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+    ax3, ay3, az3 = am * b3x, am * b3y, am * b3z - g
+    if drag:
+        ax3 -= drag_per_mass * (vx3 - air[3])
+        ay3 -= drag_per_mass * (vy3 - air[4])
+        az3 -= drag_per_mass * (vz3 - air[5])
+    dw3 = -(sx * sp + sy * sq + sz * sr)
+    dx3 = sw * sp + sy * sr - sz * sq
+    dy3 = sw * sq - sx * sr + sz * sp
+    dz3 = sw * sr + sx * sq - sy * sp
+    dp3, dq3, dr3 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+    # stage 4, at t + h along stage 3
+    vx4, vy4, vz4 = vx + h * ax3, vy + h * ay3, vz + h * az3
+    sw, sx, sy, sz = qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3
+    sp, sq, sr = p + h * dp3, q + h * dq3, r + h * dr3
+    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
+    ax4, ay4, az4 = ae * b3x, ae * b3y, ae * b3z - g
+    if drag:
+        ax4 -= drag_per_mass * (vx4 - air[6])
+        ay4 -= drag_per_mass * (vy4 - air[7])
+        az4 -= drag_per_mass * (vz4 - air[8])
+    dw4 = -(sx * sp + sy * sq + sz * sr)
+    dx4 = sw * sp + sy * sr - sz * sq
+    dy4 = sw * sq - sx * sr + sz * sp
+    dz4 = sw * sr + sx * sq - sy * sp
+    dp4, dq4, dr4 = xe - gyro_x * sq * sr, ye - gyro_y * sp * sr, ze - gyro_z * sp * sq
+    qw += qh6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)
+    qx += qh6 * (dx1 + 2.0 * (dx2 + dx3) + dx4)
+    qy += qh6 * (dy1 + 2.0 * (dy2 + dy3) + dy4)
+    qz += qh6 * (dz1 + 2.0 * (dz2 + dz3) + dz4)
+    # Renormalise the quaternion (RK4 does not preserve the unit norm exactly).
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    if not (qn > 0.0 and math.isfinite(qn)):
+        return False
+    out = (
+        px + h6 * (vx + 2.0 * (vx2 + vx3) + vx4),
+        py + h6 * (vy + 2.0 * (vy2 + vy3) + vy4),
+        pz + h6 * (vz + 2.0 * (vz2 + vz3) + vz4),
+        vx + h6 * (ax1 + 2.0 * (ax2 + ax3) + ax4),
+        vy + h6 * (ay1 + 2.0 * (ay2 + ay3) + ay4),
+        vz + h6 * (az1 + 2.0 * (az2 + az3) + az4),
+        qw / qn, qx / qn, qy / qn, qz / qn,
+        p + h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4),
+        q + h6 * (dq1 + 2.0 * (dq2 + dq3) + dq4),
+        r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4),
+        e1, e2, e3, e4,
+    )
+    for v in out:
+        if not math.isfinite(v):
+            return False
+    for i in range(_STATE_SIZE):
+        x[i] = out[i]
+    x[17], x[18], x[19], x[20], x[21] = ae, xe, ye, ze, thrust_end_n
+    return True
+
+
 @dataclass(frozen=True)
 class SafetyLimits:
     """Thresholds beyond which the simulation stops instead of continuing."""
@@ -105,10 +250,13 @@ class Quadrotor:
         alloc = airframe.allocation_matrix()
         self._alloc = tuple(tuple(float(v) for v in row) for row in alloc)
         self._wrench, self._rigid_body = self._build_rigid_body()
-        self._decay_half = math.exp(-0.5 * dt_s / airframe.motor_time_constant_s)
-        self._decay_full = math.exp(-dt_s / airframe.motor_time_constant_s)
-        self._w_max = airframe.max_rotor_speed_rad_s
-        self._still_air = self.wind == Wind()
+        decay_half = math.exp(-0.5 * dt_s / airframe.motor_time_constant_s)
+        decay_full = math.exp(-dt_s / airframe.motor_time_constant_s)
+        # rk4_step's constants, in its order
+        self._k = np.array((*self._constants, dt_s, decay_half, decay_full, airframe.max_rotor_speed_rad_s))
+        self._air = np.zeros(9)  # the wind at t, t + h/2, t + h (zero in still air)
+        self._air_moves = airframe.drag_coefficient_n_s_m != 0.0 and self.wind != Wind()
+        self._x = np.zeros(_STEP_SIZE)
         self.t_s = 0.0
         self.status = ExitStatus.RUNNING
         self._s: list[float] = []
@@ -147,8 +295,9 @@ class Quadrotor:
         self._steps = 0
         self.status = ExitStatus.RUNNING
         self._thrust_n = self.airframe.thrust_coefficient_n_s2 * sum(x * x for x in w)
+        self._x[:_STATE_SIZE] = self._s
         # What the rotors produce at the start of the next step; step() keeps it from its end.
-        self._start_wrench = self._wrench(*self._s[13:17])[1:]
+        self._x[_START_WRENCH] = self._wrench(*self._s[13:17])[1:]
         lift_n = self._thrust_n * (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
         self._on_ground = (
             self.ground_z_m is not None and self._s[2] <= self.ground_z_m and lift_n < self.airframe.weight_n
@@ -167,6 +316,12 @@ class Quadrotor:
         quaternion w x y z (4), body rates (3), rotor speeds (4). :attr:`state` names the
         parts; this is the cheaper read for a loop that records every tick."""
         return tuple(self._s)
+
+    @property
+    def start_wrench(self) -> tuple[float, float, float, float]:
+        """The rotors' thrust per mass (m/s^2) and body angular accelerations (rad/s^2) at the
+        start of the next step (the last step's end)."""
+        return tuple(self._x[_START_WRENCH].tolist())
 
     @property
     def on_ground(self) -> bool:
@@ -219,8 +374,8 @@ class Quadrotor:
         (ax1, ax2, ax3, ax4) = (a / ixx for a in row_x)
         (ay1, ay2, ay3, ay4) = (a / iyy for a in row_y)
         (az1, az2, az3, az4) = (a / izz for a in row_z)
-        # The same constants for step(), which writes both closures out.
-        self._constants = (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass,
+        # The same constants for rk4_step(), which writes both closures out.
+        self._constants = (kf, inv_m, g, gyro_x, gyro_y, gyro_z, float(drag), drag_per_mass,
                            ax1, ax2, ax3, ax4, ay1, ay2, ay3, ay4, az1, az2, az3, az4)
 
         def wrench(w1, w2, w3, w4):
@@ -278,148 +433,27 @@ class Quadrotor:
 
         The rotor speeds obey a linear first-order lag under a held command, so they are
         advanced exactly (``w(t) = c + (w0 - c) exp(-t / tau)``) and fed to the classical
-        RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h``.
+        RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h`` (:func:`rk4_step`).
         """
         if self.status is not _RUNNING:
             return self.status
-        # The airframe constants of _build_rigid_body's closures, as locals: the four stages
-        # and both rotor wrenches are written out below rather than called (six calls with
-        # up to 15 arguments and a 10-tuple returned cost ~10 % of the step), operation for
-        # operation as wrench() and rigid_body() do them.
-        (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass, ax_1, ax_2, ax_3, ax_4, ay_1, ay_2, ay_3, ay_4,
-         az_1, az_2, az_3, az_4) = self._constants
-        w_max = self._w_max
         c1, c2, c3, c4 = rotor_speed_cmd_rad_s
-        c1 = 0.0 if not c1 > 0.0 else w_max if c1 > w_max else c1
-        c2 = 0.0 if not c2 > 0.0 else w_max if c2 > w_max else c2
-        c3 = 0.0 if not c3 > 0.0 else w_max if c3 > w_max else c3
-        c4 = 0.0 if not c4 > 0.0 else w_max if c4 > w_max else c4
-        h = self.dt_s
-        px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, w1, w2, w3, w4 = self._s
-        dh, de = self._decay_half, self._decay_full
-        m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
-        e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
-        # Thrust per mass and angular accelerations at t (the previous step's end, kept),
-        # t + h/2 (stages 2 and 3) and t + h: wrench(m1..m4) and wrench(e1..e4).
-        a1, x1, y1, z1 = self._start_wrench
-        f1, f2, f3, f4 = kf * m1 * m1, kf * m2 * m2, kf * m3 * m3, kf * m4 * m4
-        am = (f1 + f2 + f3 + f4) * inv_m
-        xm = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
-        ym = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
-        zm = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
-        f1, f2, f3, f4 = kf * e1 * e1, kf * e2 * e2, kf * e3 * e3, kf * e4 * e4
-        thrust_end_n = f1 + f2 + f3 + f4
-        ae = thrust_end_n * inv_m
-        xe = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
-        ye = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
-        ze = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
-        hh = 0.5 * h
-        h6 = h / 6.0
-        # The same step sizes for the quaternion, halved: the stages form 2 q' (see
-        # _build_rigid_body).
-        qh, qhh, qh6 = 0.5 * h, 0.25 * h, h / 12.0
-        # Classical RK4 stages; each stage's velocity is the position derivative. In each:
-        # the body z axis (third column of R(q)), the acceleration along it less gravity (and
-        # drag against the air), 2 q' = q * (0, w), and Euler's equations.
-        if drag:
-            if self._still_air:
-                wind = wind_mid = wind_end = ZERO3
-            else:
-                t = self.t_s
-                wind = self.wind.velocity_m_s(t)
-                wind_mid = self.wind.velocity_m_s(t + 0.5 * h)
-                wind_end = self.wind.velocity_m_s(t + h)
-        # stage 1, at t
-        b3x, b3y, b3z = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
-        ax1, ay1, az1 = a1 * b3x, a1 * b3y, a1 * b3z - g
-        if drag:
-            ax1 -= drag_per_mass * (vx - wind[0])
-            ay1 -= drag_per_mass * (vy - wind[1])
-            az1 -= drag_per_mass * (vz - wind[2])
-        dw1 = -(qx * p + qy * q + qz * r)
-        dx1 = qw * p + qy * r - qz * q
-        dy1 = qw * q - qx * r + qz * p
-        dz1 = qw * r + qx * q - qy * p
-        dp1, dq1, dr1 = x1 - gyro_x * q * r, y1 - gyro_y * p * r, z1 - gyro_z * p * q
-        # stage 2, at t + h/2 along stage 1
-        vx2, vy2, vz2 = vx + hh * ax1, vy + hh * ay1, vz + hh * az1
-        sw, sx, sy, sz = qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1
-        sp, sq, sr = p + hh * dp1, q + hh * dq1, r + hh * dr1
-        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-        ax2, ay2, az2 = am * b3x, am * b3y, am * b3z - g
-        if drag:
-            ax2 -= drag_per_mass * (vx2 - wind_mid[0])
-            ay2 -= drag_per_mass * (vy2 - wind_mid[1])
-            az2 -= drag_per_mass * (vz2 - wind_mid[2])
-        dw2 = -(sx * sp + sy * sq + sz * sr)
-        dx2 = sw * sp + sy * sr - sz * sq
-        dy2 = sw * sq - sx * sr + sz * sp
-        dz2 = sw * sr + sx * sq - sy * sp
-        dp2, dq2, dr2 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
-        # stage 3, at t + h/2 along stage 2
-        vx3, vy3, vz3 = vx + hh * ax2, vy + hh * ay2, vz + hh * az2
-        sw, sx, sy, sz = qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2
-        sp, sq, sr = p + hh * dp2, q + hh * dq2, r + hh * dr2
-        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-        ax3, ay3, az3 = am * b3x, am * b3y, am * b3z - g
-        if drag:
-            ax3 -= drag_per_mass * (vx3 - wind_mid[0])
-            ay3 -= drag_per_mass * (vy3 - wind_mid[1])
-            az3 -= drag_per_mass * (vz3 - wind_mid[2])
-        dw3 = -(sx * sp + sy * sq + sz * sr)
-        dx3 = sw * sp + sy * sr - sz * sq
-        dy3 = sw * sq - sx * sr + sz * sp
-        dz3 = sw * sr + sx * sq - sy * sp
-        dp3, dq3, dr3 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
-        # stage 4, at t + h along stage 3
-        vx4, vy4, vz4 = vx + h * ax3, vy + h * ay3, vz + h * az3
-        sw, sx, sy, sz = qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3
-        sp, sq, sr = p + h * dp3, q + h * dq3, r + h * dr3
-        b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-        ax4, ay4, az4 = ae * b3x, ae * b3y, ae * b3z - g
-        if drag:
-            ax4 -= drag_per_mass * (vx4 - wind_end[0])
-            ay4 -= drag_per_mass * (vy4 - wind_end[1])
-            az4 -= drag_per_mass * (vz4 - wind_end[2])
-        dw4 = -(sx * sp + sy * sq + sz * sr)
-        dx4 = sw * sp + sy * sr - sz * sq
-        dy4 = sw * sq - sx * sr + sz * sp
-        dz4 = sw * sr + sx * sq - sy * sp
-        dp4, dq4, dr4 = xe - gyro_x * sq * sr, ye - gyro_y * sp * sr, ze - gyro_z * sp * sq
-        qw += qh6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)
-        qx += qh6 * (dx1 + 2.0 * (dx2 + dx3) + dx4)
-        qy += qh6 * (dy1 + 2.0 * (dy2 + dy3) + dy4)
-        qz += qh6 * (dz1 + 2.0 * (dz2 + dz3) + dz4)
-        # Renormalise the quaternion (RK4 does not preserve the unit norm exactly).
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if not (qn > 0.0 and math.isfinite(qn)):
+        x = self._x
+        if self._air_moves:  # drag against a wind that may change: at t, t + h/2 and t + h
+            t, h, wind = self.t_s, self.dt_s, self.wind
+            self._air[:] = (*wind.velocity_m_s(t), *wind.velocity_m_s(t + 0.5 * h), *wind.velocity_m_s(t + h))
+        if not rk4_step(x, c1, c2, c3, c4, self._k, self._air):
             self.status = ExitStatus.NONFINITE
             return self.status
-        s = [
-            px + h6 * (vx + 2.0 * (vx2 + vx3) + vx4),
-            py + h6 * (vy + 2.0 * (vy2 + vy3) + vy4),
-            pz + h6 * (vz + 2.0 * (vz2 + vz3) + vz4),
-            vx + h6 * (ax1 + 2.0 * (ax2 + ax3) + ax4),
-            vy + h6 * (ay1 + 2.0 * (ay2 + ay3) + ay4),
-            vz + h6 * (az1 + 2.0 * (az2 + az3) + az4),
-            qw / qn, qx / qn, qy / qn, qz / qn,
-            p + h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4),
-            q + h6 * (dq1 + 2.0 * (dq2 + dq3) + dq4),
-            r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4),
-            e1, e2, e3, e4,
-        ]
-        # A NaN or infinity anywhere makes the plain sum non-finite (it never raises); only
-        # then is each element checked, since a huge finite state also overflows the sum.
-        if not math.isfinite(sum(s)) and not all(map(math.isfinite, s)):
-            self.status = ExitStatus.NONFINITE
-            return self.status
+        s = x.tolist()
+        self._thrust_n = s[_THRUST_END]
+        del s[_STATE_SIZE:]
         self._steps += 1
-        self.t_s = self._t0_s + self._steps * h
-        self._thrust_n = thrust_end_n
-        self._start_wrench = (ae, xe, ye, ze)  # the next step starts from these rotor speeds
+        self.t_s = self._t0_s + self._steps * self.dt_s
         self._on_ground = False
         if self.ground_z_m is not None and s[2] <= self.ground_z_m:
             self._ground_contact(s)
+            x[:_STATE_SIZE] = s
         self._s = s
         # Safety limits, checked on the state as stored (after ground contact), against the
         # squared thresholds the ``limits`` setter keeps.

@@ -85,7 +85,7 @@ def test_plant_step_equals_its_closures_to_the_bit(layout, inertia, drag, wind):
     airframe = Airframe(0.030, inertia, 0.046, 2.3e-8, 0.00699, 2500.0, 0.03, layout, 9.81, drag)
     quad = Quadrotor(airframe, wind=wind, ground_z_m=None)
     quad.reset((0.0, 0.0, 1.0), (0.1, 0.2, -0.3), (0.9, 0.3, -0.2, 0.1), (1.0, -2.0, 0.5))
-    s, start_wrench = list(quad.state_vector()), quad._start_wrench
+    s, start_wrench = list(quad.state_vector()), quad.start_wrench
     rnd = random.Random(11)
     hover = airframe.hover_rotor_speed_rad_s
     for _ in range(1500):
@@ -94,7 +94,7 @@ def test_plant_step_equals_its_closures_to_the_bit(layout, inertia, drag, wind):
         assert quad.step(command) is ExitStatus.RUNNING
         s, start_wrench = closure_step(quad, s, start_wrench, command, t_s)
         assert repr(quad.state_vector()) == repr(tuple(s))
-        assert quad._start_wrench == start_wrench
+        assert quad.start_wrench == start_wrench
 
 
 @pytest.mark.parametrize("yaw_rad", [0.0, -0.0])

@@ -1,0 +1,23 @@
+"""Numba's ahead-of-use compiler for the per-step math that runs thousands of times a second.
+
+The plant's RK4 step is about 170 floating-point lines. Interpreted by CPython 3.11 it cost
+12-24 us here (2800 bytecodes, most of the simulator's time in a lockstep exchange); compiled
+by numba it is a few hundred nanoseconds plus the call. The functions stay plain Python over
+floats and float64 arrays, so they read as the math they are, and ``fn.py_func`` is the same
+source run by the interpreter (tests hold the two to the bit).
+
+:func:`kernel` compiles for one explicit signature, so the machine code is built (or loaded
+from numba's on-disk cache in ``__pycache__``) at import rather than at a first call in
+flight, and arguments are converted to it (an int command is a float64) instead of
+triggering a second compilation. No ``fastmath``: IEEE operations in source order, the
+same results as the interpreter's.
+"""
+
+from __future__ import annotations
+
+import numba
+
+
+def kernel(signature: str):
+    """``numba.njit`` for one signature, cached on disk, without the GIL held."""
+    return numba.njit(signature, cache=True, nogil=True)
