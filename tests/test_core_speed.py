@@ -1,12 +1,12 @@
-"""The written-out hot paths of the flight core against the calls they replace, to the bit.
+"""The fast forms of the flight core's hot paths against the forms they replace, to the bit.
 
-benchmarks/bench_core.py's targets were met by writing calls out (the plant's RK4 stages,
-the LQR's Euler angles and reference cache, the mixer's fast path), by skipping work whose
-result is known exactly (the modulo of an angle already in range, cos and sin of yaw 0) and
-by building NamedTuples with ``tuple.__new__``. Each claims the same floating-point result
-as the form it replaced; tests/test_speed_equivalence.py holds whole flights to recorded
-values within 1e-12, these hold each step to the bit (``==`` on floats, or ``repr`` where
-the sign of a zero matters).
+benchmarks/bench_core.py's targets were met by compiling the plant's RK4 step and the LQR
+tick with numba (sim_bridge.jit: no fastmath, IEEE operations in source order), by writing
+calls out (the RK4 stages, the flat reference state, the mixer's fast path), by skipping
+work whose result is known exactly (cos and sin of yaw 0) and by building NamedTuples with
+``tuple.__new__``. Each claims the same floating-point result as the form it replaced;
+tests/test_speed_equivalence.py holds whole flights to recorded values within 1e-12, these
+hold each step to the bit (``==`` on floats, or ``repr`` where the sign of a zero matters).
 """
 
 from __future__ import annotations
@@ -17,11 +17,10 @@ import random
 import pytest
 
 from flightctl.controllers.base import desired_axes, euler_angles_of_axes, euler_rates, jerk_body_rates
-from flightctl.controllers.lqr import _flat_reference_state
+from flightctl.controllers.lqr import flat_reference_state
 from flightctl.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, Wind
-from sim_bridge.rotation import wrap_pi
 
 
 def closure_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float):
@@ -112,23 +111,34 @@ def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers
         rates = jerk_body_rates(jerk, yaw_rate, b1, b2, b3, f_norm, m)
         angles = euler_angles_of_axes(b1, b2, b3)
         expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates), b3[0], b3[1])
-        assert _flat_reference_state(m, g, min_force_z_n, acceleration, jerk, yaw_rad, yaw_rate) == expected
+        assert flat_reference_state(m, g, min_force_z_n, acceleration, jerk, yaw_rad, yaw_rate) == expected
 
 
-def test_lqr_angle_wrap_equals_wrap_pi():
-    # LQR.update takes the modulo of (a + pi) only outside [0, 2 pi), where it is not the
-    # identity; the lines below are its, against sim_bridge.rotation.wrap_pi.
-    two_pi = 2.0 * math.pi
+def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():
+    # lqr_wrench is numba-compiled (sim_bridge.jit, no fastmath); py_func is the same lines
+    # run by CPython. Random states (tumbling, inverted, far from the reference) and
+    # references with and without position and velocity, through both K products.
+    from flightctl.controllers.lqr import LQR, lqr_wrench
+
+    airframe = Airframe(0.030, (1.43e-5, 1.43e-5, 2.89e-5), 0.046, 2.3e-8, 0.00699, 2500.0, 0.03, "x", 9.81, 0.0)
+    block_sparse = LQR(airframe, (1.0,) * 12, (0.1, 1.0, 1.0, 1.0))
+    full = LQR(airframe, (1.0,) * 12, (0.1, 1.0, 1.0, 1.0))
+    full._constants[11] = 0.0  # _BLOCK_SPARSE off: the 48-product path
     rnd = random.Random(13)
-    edges = [k * math.pi + d for k in range(-5, 6) for d in (0.0, 1e-15, -1e-15, 4e-16, -4e-16)]
-    values = edges + [rnd.uniform(-12.0, 12.0) for _ in range(20000)] + [0.0, -0.0, math.nan, math.inf, -math.inf]
-    outside = 0
-    for a in values:
-        e = a + math.pi
-        outside += not 0.0 <= e < two_pi
-        e = (e if 0.0 <= e < two_pi else e % two_pi) - math.pi
-        assert repr(e) == repr(wrap_pi(a))
-    assert outside > 10000  # both branches taken many times
+    for i in range(4000):
+        q = [rnd.gauss(0.0, 1.0) for _ in range(4)]
+        n = math.sqrt(sum(c * c for c in q))
+        args = (*(rnd.uniform(-3.0, 3.0) for _ in range(6)), *(c / n for c in q),
+                *(rnd.uniform(-8.0, 8.0) for _ in range(3)), i % 3 != 0, *(rnd.uniform(-3.0, 3.0) for _ in range(3)),
+                i % 4 != 0, *(rnd.uniform(-2.0, 2.0) for _ in range(3)), *(rnd.uniform(-15.0, 15.0) for _ in range(6)),
+                rnd.uniform(-4.0, 4.0), rnd.uniform(-2.0, 2.0))
+        wrenches = []
+        for controller in (block_sparse, full):
+            compiled = lqr_wrench(*args, controller._constants)
+            assert repr(compiled) == repr(tuple(map(float, lqr_wrench.py_func(*args, controller._constants))))
+            wrenches.append(compiled)
+        # the 48 products of a block-sparse K: the 12, plus entries within 1e-9 of zero
+        assert wrenches[0] == pytest.approx(wrenches[1], rel=1e-6, abs=1e-9)
 
 
 @pytest.mark.parametrize(("cls", "fields"), [

@@ -29,7 +29,7 @@ from flightctl.controllers.base import (
     jerk_body_rates,
 )
 from flightctl.controllers.integral import IntegralAction
-from flightctl.controllers.lqr import LQR, _flat_reference_state
+from flightctl.controllers.lqr import LQR, flat_reference_state
 from flightctl.controllers.luukkonen import LuukkonenGains, LuukkonenPD
 from flightctl.flight import fly, load_setup
 from flightctl.mixer import Mixer, _max4, _min4
@@ -453,7 +453,7 @@ def test_lqr_flat_reference_state_is_the_composition_of_the_shared_helpers():
         rates = jerk_body_rates(ref.jerk_m_s3, ref.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
         angles = euler_angles_of_axes(b1, b2, b3)
         expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates), b3[0], b3[1])
-        got = _flat_reference_state(m, g, min_force_z_n, ref.acceleration_m_s2, ref.jerk_m_s3, ref.yaw_rad,
+        got = flat_reference_state(m, g, min_force_z_n, ref.acceleration_m_s2, ref.jerk_m_s3, ref.yaw_rad,
                                     ref.yaw_rate_rad_s)
         assert got == expected  # written out operation for operation: equal to the bit
 
@@ -465,20 +465,19 @@ def make_lqr(airframe: Airframe) -> LQR:
                tilt_max_rad=setup.params.tilt_max_rad)
 
 
-def test_lqr_reference_cache_never_changes_a_command():
-    # One controller sees each reference twice (the second time rebuilt, as IntegralAction
-    # hands it over) and then the next; a fresh controller (nothing cached) must agree.
-    # Then each value the cache keys on changes alone.
+def test_lqr_tick_depends_only_on_the_values_it_is_given():
+    # The compiled tick keeps nothing between calls: a reference rebuilt (as IntegralAction
+    # hands it over), the same state and reference again after others, and a fresh controller
+    # all give the same wrench; and each reference value it reads changes it.
     airframe = pinned_airframe()
-    cached, fresh = make_lqr(airframe), make_lqr(airframe)
-    for t_s, state, ref in random_states_and_references(300, seed=3):
-        variants = [ref, Reference(*ref)]
-        for change in ({"jerk_m_s3": (1.0, -2.0, 3.0)}, {"yaw_rad": 0.3}, {"yaw_rate_rad_s": -0.7},
-                       {"acceleration_m_s2": (0.5, 0.5, 0.5)}):
-            variants.append(variants[-1]._replace(**change))  # one value differs from the last
-        for reference in variants:
-            fresh._cached_key = None  # forget: computed from scratch
-            assert cached.update(t_s, state, reference) == fresh.update(t_s, state, reference)
+    used, fresh = make_lqr(airframe), make_lqr(airframe)
+    ticks = list(random_states_and_references(300, seed=3))
+    first = [used.update(t_s, state, ref) for t_s, state, ref in ticks]
+    for (t_s, state, ref), wrench in zip(reversed(ticks), reversed(first), strict=True):
+        assert used.update(t_s, state, Reference(*ref)) == wrench == fresh.update(t_s, state, ref)
+        for change in ({"jerk_m_s3": (1.0, -2.0, 3.0)}, {"yaw_rad": ref.yaw_rad + 0.3},
+                       {"yaw_rate_rad_s": -0.7}, {"acceleration_m_s2": (0.5, 0.5, 0.5)}):
+            assert used.update(t_s, state, ref._replace(**change)) != wrench
 
 
 def luukkonen_textbook(airframe: Airframe, gains: LuukkonenGains, tilt_max_rad: float, state, ref) -> Wrench:

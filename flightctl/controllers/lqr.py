@@ -25,17 +25,18 @@ the gain was designed:
 from __future__ import annotations
 
 import math
-from math import asin, atan2, cos, hypot, sin, sqrt
+from math import asin, atan2, cos, sin, sqrt
 
 import numpy as np
 
 from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
 from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import Vec3
+from sim_bridge.jit import kernel
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi  # as in wrap_pi
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 class LQR:
@@ -59,156 +60,43 @@ class LQR:
         q, r = np.diag(q_diag), np.diag(r_diag)
         k = dlqr_gain(a, b, q, r, 1.0 / rate_hz) if discrete else lqr_gain(a, b, q, r)
         self.gain_matrix = k
-        self._k = tuple(tuple(float(v) for v in row) for row in k)
         self.max_position_error_m = max_position_error_m
         self.tilt_max_rad = tilt_max_rad
-        self._cos_tilt_max_sq = math.cos(tilt_max_rad) ** 2
-        self._blocks = _decoupled_blocks(k)
-        self._roll_gain = float(k[1, 3])  # roll torque per rad of roll error
-        self._pitch_gain = float(k[2, 4])
+        blocks = _decoupled_blocks(k)
         m, g = airframe.mass_kg, airframe.gravity_m_s2
-        self._min_force_z_n = 0.1 * m * g  # the reference thrust keeps at least 10 % of the weight upward
         ixx, iyy, izz = airframe.inertia_kg_m2
-        self._gyro = (izz - iyy, ixx - izz, iyy - ixx)  # gyroscopic torque per rate product
-        self._cached_key: tuple | None = None
-        self._cached_nominal: tuple[float, ...] = ()
+        self._constants = np.array((
+            m, g,
+            0.1 * m * g,  # the reference thrust keeps at least 10 % of the weight upward
+            max_position_error_m, tilt_max_rad, math.cos(tilt_max_rad) ** 2,
+            k[1, 3], k[2, 4],  # roll (pitch) torque per rad of roll (pitch) error
+            izz - iyy, ixx - izz, iyy - ixx,  # gyroscopic torque per rate product
+            float(blocks is not None), *(blocks or (0.0,) * 12), *k.ravel(),
+        ), dtype=float)
+        assert self._constants.size == _CONSTANTS_SIZE
 
     def reset(self) -> None:
         pass
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
-        # Written for the tick's cost in CPython 3.11, results to the bit as the plain form:
-        # NamedTuples unpacked rather than read by field name (each field read is a
-        # descriptor call), euler_angles_and_rates() (flightctl.controllers.base) written out
-        # (its lines repeated, operation for operation), the angle wraps' modulo taken only
-        # when the value is outside [0, 2 pi) (where it is the identity), and the result
-        # built by fast_new (flightctl.types).
         ref_position, ref_velocity, acceleration, jerk, _, heading, yaw_rate, _ = reference
-        position, velocity, (qw, qx, qy, qz), (p, q, r) = state
-        # The flat reference state (f_norm, cos_tilt, roll, pitch, yaw, roll', pitch', yaw'),
-        # cached on the values it depends on (acceleration, jerk, yaw, yaw rate) rather than
-        # on the Reference object, which IntegralAction rebuilds every tick: a held setpoint
-        # is computed once however it is wrapped. In flight the acceleration changes every
-        # tick, so it is compared first.
-        key = self._cached_key
-        if key is None or acceleration != key[0] or jerk != key[1] or heading != key[2] or yaw_rate != key[3]:
-            af = self.airframe
-            self._cached_nominal = _flat_reference_state(
-                af.mass_kg, af.gravity_m_s2, self._min_force_z_n, acceleration, jerk, heading, yaw_rate
-            )
-            self._cached_key = (acceleration, jerk, heading, yaw_rate)
-        f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r, b3x_r, b3y_r = self._cached_nominal
-        # euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
-        roll = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-        sin_pitch = 2.0 * (qw * qy - qz * qx)
-        pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-        yaw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        sr, cr = sin(roll), cos(roll)
-        cp = cos(pitch)
-        if -1e-6 < cp < 1e-6:
-            cp = 1e-6 if cp >= 0.0 else -1e-6
-        tp = sin(pitch) / cp
-        qs_rc = q * sr + r * cr
-        droll, dpitch, dyaw = p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
-        (px, py, pz), (vx, vy, vz) = position, velocity
-        if ref_position is None:
-            ex = ey = ez = 0.0
-        else:
-            rx, ry, rz = ref_position
-            ex, ey, ez = px - rx, py - ry, pz - rz
-            norm = sqrt(ex * ex + ey * ey + ez * ez)
-            if norm > self.max_position_error_m:
-                scale = self.max_position_error_m / norm
-                ex, ey, ez = ex * scale, ey * scale, ez * scale
-        if ref_velocity is None:
-            evx, evy, evz = vx, vy, vz
-        else:
-            rvx, rvy, rvz = ref_velocity
-            evx, evy, evz = vx - rvx, vy - rvy, vz - rvz
-        # K is designed about hover at yaw 0, where pitch moves x and roll moves y. At any yaw
-        # the same holds in the vehicle's own heading frame (Z-Y-X Euler roll and pitch are
-        # about its axes), so the horizontal errors are expressed there: in the reference's
-        # heading frame a vehicle facing north flew away, and one still turning towards a new
-        # yaw first flew away from its target. The reference tilt is taken in the vehicle's
-        # heading frame too: the roll and pitch that, at the vehicle's yaw, put the body z
-        # axis on the reference thrust axis b3 (Rz(yaw) Ry(pitch) Rx(roll) e3 = b3).
-        c, s = cos(yaw), sin(yaw)
-        ex, ey = c * ex + s * ey, c * ey - s * ex
-        evx, evy = c * evx + s * evy, c * evy - s * evx
-        if (roll_r != 0.0 or pitch_r != 0.0) and yaw != yaw_r:
-            tx, ty = c * b3x_r + s * b3y_r, c * b3y_r - s * b3x_r  # b3 in the vehicle's heading frame
-            roll_r = -asin(-1.0 if ty < -1.0 else 1.0 if ty > 1.0 else ty)
-            pitch_r = atan2(tx, cos_tilt_ref)
-        # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
-        # (sim_bridge.rotation.wrap_pi, (a + pi) % 2 pi - pi, written out).
-        e_roll = roll - roll_r + _PI
-        e_roll = (e_roll if 0.0 <= e_roll < _TWO_PI else e_roll % _TWO_PI) - _PI
-        e_pitch = pitch - pitch_r + _PI
-        e_pitch = (e_pitch if 0.0 <= e_pitch < _TWO_PI else e_pitch % _TWO_PI) - _PI
-        e_yaw = yaw - yaw_r + _PI
-        e_yaw = (e_yaw if 0.0 <= e_yaw < _TWO_PI else e_yaw % _TWO_PI) - _PI
-        e_droll, e_dpitch, e_dyaw = droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r
-        # Each input splits into a translational part (position and velocity errors) and
-        # a rotational part (angle and rate errors).
-        blocks = self._blocks
-        if blocks is not None:
-            # Diagonal Q and R decouple the hover model into z, x-pitch, y-roll and yaw
-            # chains, so K is block-sparse: 12 products instead of 48.
-            kz, kvz, ky, kvy, kroll, kdroll, kx, kvx, kpitch, kdpitch, kyaw, kdyaw = blocks
-            t0, r0 = kz * ez + kvz * evz, 0.0
-            t1, r1 = ky * ey + kvy * evy, kroll * e_roll + kdroll * e_droll
-            t2, r2 = kx * ex + kvx * evx, kpitch * e_pitch + kdpitch * e_dpitch
-            t3, r3 = 0.0, kyaw * e_yaw + kdyaw * e_dyaw
-        else:
-            (t0, t1, t2, t3), (r0, r1, r2, r3) = self._full_product(
-                (ex, ey, ez, evx, evy, evz), (e_roll, e_pitch, e_yaw, e_droll, e_dpitch, e_dyaw))
-        roll_gain, pitch_gain = self._roll_gain, self._pitch_gain
-        if roll_gain > 0.0 and pitch_gain > 0.0:
-            # Tilt limit: the translational part of the roll/pitch torque acts as an attitude
-            # offset (t / K_angle); keep reference attitude plus offset inside the cone.
-            roll_des = roll_r - t1 / roll_gain
-            pitch_des = pitch_r - t2 / pitch_gain
-            tilt_des = hypot(roll_des, pitch_des)
-            if tilt_des > self.tilt_max_rad:
-                scale = self.tilt_max_rad / tilt_des
-                t1 = (roll_r - roll_des * scale) * roll_gain
-                t2 = (pitch_r - pitch_des * scale) * pitch_gain
-        gyro_x, gyro_y, gyro_z = self._gyro
-        # The model's Euler accelerations equal body accelerations at hover; add the
-        # gyroscopic term the linearisation dropped.
-        # The linear model's thrust acts vertically. Keep its vertical part as the vehicle
-        # tilts (T / cos tilt, as seed 000 eq. 1), fading to zero thrust past 90 degrees so an
-        # inverted vehicle rights itself instead of driving itself down.
-        cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-        # (max() written as comparisons: a builtin max call costs ~0.3 us in CPython 3.11)
-        if cos_tilt > 0.0:
-            cos_tilt_sq, floor_sq = cos_tilt * cos_tilt, self._cos_tilt_max_sq
-            tilt_gain = cos_tilt_ref * cos_tilt / (floor_sq if floor_sq > cos_tilt_sq else cos_tilt_sq)
-        else:
-            tilt_gain = 0.0
-        thrust_n = (f_norm - (t0 + r0)) * tilt_gain
-        return fast_new(Wrench, (
-            0.0 if 0.0 > thrust_n else thrust_n,
-            (-(t1 + r1) + gyro_x * q * r, -(t2 + r2) + gyro_y * p * r, -(t3 + r3) + gyro_z * p * q),
-        ))
-
-    def _full_product(self, translation: tuple[float, ...], rotation: tuple[float, ...]):
-        """``K e`` split into its translational and rotational parts, for a K that is not
-        block-sparse (a separate method: its generator expressions would make every error a
-        closure cell in :meth:`update`)."""
-        ex, ey, ez, evx, evy, evz = translation
-        e_roll, e_pitch, e_yaw, e_droll, e_dpitch, e_dyaw = rotation
-        return (
-            tuple(k[0] * ex + k[1] * ey + k[2] * ez + k[6] * evx + k[7] * evy + k[8] * evz for k in self._k),
-            tuple(k[3] * e_roll + k[4] * e_pitch + k[5] * e_yaw + k[9] * e_droll + k[10] * e_dpitch
-                  + k[11] * e_dyaw for k in self._k),
+        (px, py, pz), (vx, vy, vz), (qw, qx, qy, qz), (p, q, r) = state
+        rx, ry, rz = _ZERO3 if ref_position is None else ref_position
+        rvx, rvy, rvz = _ZERO3 if ref_velocity is None else ref_velocity
+        ax, ay, az = acceleration
+        jx, jy, jz = jerk
+        thrust_n, tx, ty, tz = lqr_wrench(
+            px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, ref_position is not None, rx, ry, rz,
+            ref_velocity is not None, rvx, rvy, rvz, ax, ay, az, jx, jy, jz, heading, yaw_rate, self._constants,
         )
+        return fast_new(Wrench, (thrust_n, (tx, ty, tz)))
 
 
-def _flat_reference_state(
-    mass_kg: float, gravity_m_s2: float, min_force_z_n: float, acceleration_m_s2: Vec3, jerk_m_s3: Vec3,
-    yaw_rad: float, yaw_rate_rad_s: float,
-) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+@kernel("UniTuple(float64, 10)(float64, float64, float64, UniTuple(float64, 3), UniTuple(float64, 3), float64, "
+        "float64)")
+def flat_reference_state(
+    mass_kg, gravity_m_s2, min_force_z_n, acceleration_m_s2, jerk_m_s3, yaw_rad, yaw_rate_rad_s,
+):
     """The flat reference state of one reference: ``(|F|, b3_z, roll, pitch, yaw, roll',
     pitch', yaw', b3_x, b3_y)`` (``b3`` the thrust axis, world frame).
 
@@ -224,7 +112,7 @@ def _flat_reference_state(
     # desired_axes: b3 along F, b2 = b3 x heading (normalised), b1 = b2 x b3
     f_norm = sqrt(fx * fx + fy * fy + fz * fz)
     b3x, b3y, b3z = fx / f_norm, fy / f_norm, fz / f_norm
-    # (cos 0 and sin 0 are 1 and 0 exactly: the two calls are skipped for the usual yaw 0)
+    # (cos 0 and sin 0 are 1 and 0 exactly; skipped, so a yaw of -0.0 gives +0.0 as before)
     cx, cy = (cos(yaw_rad), sin(yaw_rad)) if yaw_rad else (1.0, 0.0)
     b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
     n2 = sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
@@ -253,6 +141,125 @@ def _flat_reference_state(
     tp = sin(pitch) / cp
     qs_rc = q * sr + r * cr
     return (f_norm, b3z, roll, pitch, yaw, p + qs_rc * tp, q * cr - r * sr, qs_rc / cp, b3x, b3y)
+
+
+# lqr_wrench's constants, one float64 array: these scalars, then the 12 block gains (zeros
+# when K is not block-sparse), then K row by row.
+_MASS, _GRAVITY, _MIN_FORCE_Z, _MAX_POSITION_ERROR, _TILT_MAX, _COS_TILT_MAX_SQ = 0, 1, 2, 3, 4, 5
+_ROLL_GAIN, _PITCH_GAIN, _GYRO_X, _GYRO_Y, _GYRO_Z, _BLOCK_SPARSE = 6, 7, 8, 9, 10, 11
+_BLOCKS, _K = 12, 24
+_CONSTANTS_SIZE = 24 + 48
+
+
+@kernel("UniTuple(float64, 4)(" + ", ".join(["float64"] * 13) + ", boolean, float64, float64, float64, "
+        "boolean, float64, float64, float64, " + ", ".join(["float64"] * 8) + ", float64[::1])")
+def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx, ry, rz, has_velocity,
+               rvx, rvy, rvz, ax, ay, az, jx, jy, jz, heading, yaw_rate, k):
+    """One LQR tick: ``(thrust N, torque x, y, z N m)`` for the state (position, velocity,
+    attitude quaternion w x y z, body rates; world z up, body FLU) and the reference
+    (position and velocity, each only if ``has_...``; acceleration, jerk, yaw, yaw rate),
+    with the constants ``k`` :class:`LQR` lays out (``_MASS`` ...).
+
+    Compiled (sim_bridge.jit): the interpreted tick cost 4-6 us, most of it bytecodes
+    dispatching float operations. tests/test_core_speed.py holds it to ``py_func``, the same
+    lines interpreted, to the bit.
+    """
+    f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r, b3x_r, b3y_r = flat_reference_state(
+        k[_MASS], k[_GRAVITY], k[_MIN_FORCE_Z], (ax, ay, az), (jx, jy, jz), heading, yaw_rate)
+    # euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s) (flightctl.controllers.base)
+    roll = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    sin_pitch = 2.0 * (qw * qy - qz * qx)
+    pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
+    yaw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    sr, cr = sin(roll), cos(roll)
+    cp = cos(pitch)
+    if -1e-6 < cp < 1e-6:
+        cp = 1e-6 if cp >= 0.0 else -1e-6
+    tp = sin(pitch) / cp
+    qs_rc = q * sr + r * cr
+    droll, dpitch, dyaw = p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
+    if has_position:
+        ex, ey, ez = px - rx, py - ry, pz - rz
+        norm = sqrt(ex * ex + ey * ey + ez * ez)
+        if norm > k[_MAX_POSITION_ERROR]:
+            scale = k[_MAX_POSITION_ERROR] / norm
+            ex, ey, ez = ex * scale, ey * scale, ez * scale
+    else:
+        ex = ey = ez = 0.0
+    if has_velocity:
+        evx, evy, evz = vx - rvx, vy - rvy, vz - rvz
+    else:
+        evx, evy, evz = vx, vy, vz
+    # K is designed about hover at yaw 0, where pitch moves x and roll moves y. At any yaw
+    # the same holds in the vehicle's own heading frame (Z-Y-X Euler roll and pitch are
+    # about its axes), so the horizontal errors are expressed there: in the reference's
+    # heading frame a vehicle facing north flew away, and one still turning towards a new
+    # yaw first flew away from its target. The reference tilt is taken in the vehicle's
+    # heading frame too: the roll and pitch that, at the vehicle's yaw, put the body z
+    # axis on the reference thrust axis b3 (Rz(yaw) Ry(pitch) Rx(roll) e3 = b3).
+    c, s = cos(yaw), sin(yaw)
+    ex, ey = c * ex + s * ey, c * ey - s * ex
+    evx, evy = c * evx + s * evy, c * evy - s * evx
+    if (roll_r != 0.0 or pitch_r != 0.0) and yaw != yaw_r:
+        tx, ty = c * b3x_r + s * b3y_r, c * b3y_r - s * b3x_r  # b3 in the vehicle's heading frame
+        roll_r = -asin(-1.0 if ty < -1.0 else 1.0 if ty > 1.0 else ty)
+        pitch_r = atan2(tx, cos_tilt_ref)
+    # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
+    # (sim_bridge.rotation.wrap_pi).
+    e_roll = (roll - roll_r + _PI) % _TWO_PI - _PI
+    e_pitch = (pitch - pitch_r + _PI) % _TWO_PI - _PI
+    e_yaw = (yaw - yaw_r + _PI) % _TWO_PI - _PI
+    e_droll, e_dpitch, e_dyaw = droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r
+    # Each input splits into a translational part (position and velocity errors) and
+    # a rotational part (angle and rate errors).
+    if k[_BLOCK_SPARSE] != 0.0:
+        # Diagonal Q and R decouple the hover model into z, x-pitch, y-roll and yaw
+        # chains, so K is block-sparse: 12 products instead of 48.
+        b = _BLOCKS
+        t0, r0 = k[b] * ez + k[b + 1] * evz, 0.0
+        t1, r1 = k[b + 2] * ey + k[b + 3] * evy, k[b + 4] * e_roll + k[b + 5] * e_droll
+        t2, r2 = k[b + 6] * ex + k[b + 7] * evx, k[b + 8] * e_pitch + k[b + 9] * e_dpitch
+        t3, r3 = 0.0, k[b + 10] * e_yaw + k[b + 11] * e_dyaw
+    else:
+        t = np.empty(4)
+        rot = np.empty(4)
+        for i in range(4):
+            row = _K + 12 * i
+            t[i] = (k[row] * ex + k[row + 1] * ey + k[row + 2] * ez + k[row + 6] * evx + k[row + 7] * evy
+                    + k[row + 8] * evz)
+            rot[i] = (k[row + 3] * e_roll + k[row + 4] * e_pitch + k[row + 5] * e_yaw + k[row + 9] * e_droll
+                      + k[row + 10] * e_dpitch + k[row + 11] * e_dyaw)
+        t0, t1, t2, t3 = t[0], t[1], t[2], t[3]
+        r0, r1, r2, r3 = rot[0], rot[1], rot[2], rot[3]
+    roll_gain, pitch_gain = k[_ROLL_GAIN], k[_PITCH_GAIN]
+    if roll_gain > 0.0 and pitch_gain > 0.0:
+        # Tilt limit: the translational part of the roll/pitch torque acts as an attitude
+        # offset (t / K_angle); keep reference attitude plus offset inside the cone.
+        roll_des = roll_r - t1 / roll_gain
+        pitch_des = pitch_r - t2 / pitch_gain
+        tilt_des_sq = roll_des * roll_des + pitch_des * pitch_des
+        if tilt_des_sq > k[_TILT_MAX] * k[_TILT_MAX]:
+            scale = k[_TILT_MAX] / sqrt(tilt_des_sq)
+            t1 = (roll_r - roll_des * scale) * roll_gain
+            t2 = (pitch_r - pitch_des * scale) * pitch_gain
+    # The model's Euler accelerations equal body accelerations at hover; add the
+    # gyroscopic term the linearisation dropped.
+    # The linear model's thrust acts vertically. Keep its vertical part as the vehicle
+    # tilts (T / cos tilt, as seed 000 eq. 1), fading to zero thrust past 90 degrees so an
+    # inverted vehicle rights itself instead of driving itself down.
+    cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+    if cos_tilt > 0.0:
+        cos_tilt_sq, floor_sq = cos_tilt * cos_tilt, k[_COS_TILT_MAX_SQ]
+        tilt_gain = cos_tilt_ref * cos_tilt / (floor_sq if floor_sq > cos_tilt_sq else cos_tilt_sq)
+    else:
+        tilt_gain = 0.0
+    thrust_n = (f_norm - (t0 + r0)) * tilt_gain
+    return (
+        0.0 if 0.0 > thrust_n else thrust_n,
+        -(t1 + r1) + k[_GYRO_X] * q * r,
+        -(t2 + r2) + k[_GYRO_Y] * p * r,
+        -(t3 + r3) + k[_GYRO_Z] * p * q,
+    )
 
 
 _BLOCK_ENTRIES = ((0, 2), (0, 8), (1, 1), (1, 7), (1, 3), (1, 9), (2, 0), (2, 6), (2, 4), (2, 10), (3, 5), (3, 11))

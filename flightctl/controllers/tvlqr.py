@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightctl.controllers.base import euler_angles_and_rates
-from flightctl.controllers.lqr import LQR, _flat_reference_state
+from flightctl.controllers.lqr import LQR, flat_reference_state
 from flightctl.design import hover_linearization
 from flightctl.trajectories import Trajectory
 from flightctl.types import Reference, VehicleState, Wrench
@@ -764,7 +764,7 @@ class TVLQR:
         af = self.airframe
         # The flat state of lqr.py: attitude from the acceleration (yaw 0 here), Euler rates
         # from the jerk (zero for a MAVLink setpoint, which has none) and the yaw rate.
-        thrust, _, roll, pitch, yaw, droll, dpitch, dyaw, _, _ = _flat_reference_state(
+        thrust, _, roll, pitch, yaw, droll, dpitch, dyaw, _, _ = flat_reference_state(
             af.mass_kg, af.gravity_m_s2, 0.1 * af.weight_n, acceleration, reference_h.jerk_m_s3,
             0.0, reference.yaw_rate_rad_s)
         px, py, pz = reference_h.position_m
