@@ -6,6 +6,7 @@ sends its own clock, MAVProxy 0) means "now", as on PX4."""
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 
@@ -136,3 +137,25 @@ def test_no_pending_sample_survives_a_disarm():
     c.offboard_reference(MOVING, 10.05)
     c.disarm("test")
     assert c._pending == [] and not c._setpoint_fresh()
+
+
+def test_extrapolated_sample_equals_the_generic_form_to_the_bit():
+    # Commander._extrapolated is written out (it runs every offboard tick); the generic form it
+    # replaced, with NamedTuple._replace and generator expressions, must give the same floats.
+    c = Commander(ServiceParams(), max_collective_thrust_n=0.575)
+    horizon = c.params.setpoint_extrapolation_s
+    rnd = random.Random(5)
+    for _ in range(3000):
+        p, v, a, j = (tuple(rnd.uniform(-5.0, 5.0) for _ in range(3)) for _ in range(4))
+        ref = Reference(p, v, a, j, (0.1, 0.2, 0.3), rnd.uniform(-3, 3), rnd.uniform(-1, 1), 0.5)
+        age = rnd.choice((-0.01, 0.0, rnd.uniform(0.0, horizon), rnd.uniform(horizon, 3 * horizon)))
+        dt = min(age, horizon)
+        h2, h3 = 0.5 * dt * dt, dt * dt * dt / 6.0
+        expected = ref if age <= 0.0 else ref._replace(
+            position_m=tuple(p[i] + v[i] * dt + a[i] * h2 + j[i] * h3 for i in range(3)),
+            velocity_m_s=tuple(v[i] + a[i] * dt + j[i] * h2 for i in range(3)),
+            acceleration_m_s2=tuple(a[i] + j[i] * dt for i in range(3)),
+        )
+        got = c._extrapolated(ref, age)
+        assert type(got) is Reference and got == expected
+    assert c._extrapolated(Reference(p, None), 0.1) == Reference(p, None)  # no velocity: held as given

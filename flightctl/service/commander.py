@@ -27,7 +27,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
-from flightctl.types import ZERO3, AttitudeTarget, Reference, VehicleState
+from flightctl.types import ZERO3, AttitudeTarget, Reference, VehicleState, fast_new
 from sim_bridge.rotation import Vec3, quat_to_euler
 
 # MAV_RESULT
@@ -478,13 +478,17 @@ class Commander:
         if p is None or v is None or age_s <= 0.0:
             return reference
         dt = min(age_s, self.params.setpoint_extrapolation_s)
-        a, j = reference.acceleration_m_s2, reference.jerk_m_s3
+        # (written out: it runs on every offboard tick, where three generator expressions and
+        # NamedTuple._replace cost 7 % of a whole lockstep exchange)
+        (px, py, pz), (vx, vy, vz) = p, v
+        (ax, ay, az), (jx, jy, jz) = reference.acceleration_m_s2, reference.jerk_m_s3
         h2, h3 = 0.5 * dt * dt, dt * dt * dt / 6.0
-        return reference._replace(
-            position_m=tuple(p[i] + v[i] * dt + a[i] * h2 + j[i] * h3 for i in range(3)),
-            velocity_m_s=tuple(v[i] + a[i] * dt + j[i] * h2 for i in range(3)),
-            acceleration_m_s2=tuple(a[i] + j[i] * dt for i in range(3)),
-        )
+        return fast_new(Reference, (
+            (px + vx * dt + ax * h2 + jx * h3, py + vy * dt + ay * h2 + jy * h3, pz + vz * dt + az * h2 + jz * h3),
+            (vx + ax * dt + jx * h2, vy + ay * dt + jy * h2, vz + az * dt + jz * h2),
+            (ax + jx * dt, ay + jy * dt, az + jz * dt),
+            *reference[3:],
+        ))
 
     def _vertical_path(self, target_z: float, speed_m_s: float, then: Mode) -> Reference:
         """A rest-to-rest quintic climb from where the mode began to ``target_z``."""
