@@ -98,6 +98,19 @@ def test_each_link_numbers_its_frames(stack):
     assert steps == {1}, steps  # loopback loses nothing: one more each frame
 
 
+def test_telemetry_due_at_one_instant_shares_one_datagram(stack):
+    """The streams due at one sensor step go out as one datagram per link, as PX4 packs its
+    UDP link: one send (and one read for the ground station) instead of one per message."""
+    datagrams = []
+    while len(datagrams) < 150:
+        if types := [m.get_type() for m in stack.api.poll()]:
+            datagrams.append(types)
+    at_50_hz = [d for d in datagrams if "ATTITUDE" in d]
+    assert len(at_50_hz) > 100  # nearly every datagram: the three 50 Hz streams, with whatever else is due
+    assert all(d.count("ATTITUDE") == 1 and {"ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"} <= set(d) for d in at_50_hz)
+    assert any("GLOBAL_POSITION_INT" in d for d in at_50_hz)  # the 10 Hz streams join them
+
+
 def test_command_acks(stack):
     api = stack.api
     assert api.command(12345).result == 3  # UNSUPPORTED

@@ -660,6 +660,7 @@ class Daemon:
         if now < self._telemetry_due_s:  # no stream is due (9 sensor steps in 10 at 50 Hz streams)
             return
         builders = None
+        burst: list = []  # the messages of the streams due now: one datagram per link (as PX4 packs them)
         due = math.inf
         for mid, stream in self.streams.items():
             interval, last = stream
@@ -667,17 +668,27 @@ class Daemon:
                 stream[1] = last = now
                 if builders is None:
                     builders = self._builders()
-                self.send_message(mid, builders=builders)
+                if not self._nothing_to_say(mid):
+                    burst.append(builders[mid])
             due = min(due, last + interval)
         # the earliest time a stream can be due, less a microsecond: the test above decides
         self._telemetry_due_s = due - 1e-6
+        if burst and self.links:
+            built = [build(self.links[0].mav) for build in burst]
+            messages = [msg for b in built for msg in (b if isinstance(b, list) else (b,))]
+            for link in self.links:
+                link.send_many(messages)
+
+    def _nothing_to_say(self, mid: int) -> bool:
+        """Before the first state, only HEARTBEAT and AUTOPILOT_VERSION have contents."""
+        return mid != 0 and mid != 148 and self.state is None
 
     def send_message(self, mid: int, link: Link | None = None, builders=None) -> bool:
         """Send message ``mid`` now (to one link or all); False if it is not one we send."""
         build = (builders or self._builders()).get(mid)
         if build is None:
             return False
-        if mid != 0 and mid != 148 and self.state is None:
+        if self._nothing_to_say(mid):
             return True  # nothing to say yet; the request itself is fine
         if link is None:
             self.broadcast(build)
