@@ -80,109 +80,104 @@ _THRUST_END = 21
 _STEP_SIZE = 22
 
 
+# rk4_step's airframe constants (Quadrotor._k), by index
+_KF, _INV_M, _G, _GYRO_X, _GYRO_Y, _GYRO_Z, _DRAG, _DRAG_PER_MASS = 0, 1, 2, 3, 4, 5, 6, 7
+_ALPHA_X, _ALPHA_Y, _ALPHA_Z = 8, 12, 16  # allocation rows over the inertia, four rotors each
+_H, _DECAY_HALF, _DECAY_FULL, _W_MAX = 20, 21, 22, 23
+
+_F = "float64"
+
+
+@kernel(f"UniTuple({_F}, 5)({_F}, {_F}, {_F}, {_F}, float64[::1])")
+def rotor_wrench(w1, w2, w3, w4, k):
+    """For rotor speeds (rad/s): collective thrust (N), thrust per mass (m/s^2) and the body
+    angular accelerations the rotor torques alone cause (``I^-1 tau``, rad/s^2)."""
+    kf = k[_KF]
+    f1, f2, f3, f4 = kf * w1 * w1, kf * w2 * w2, kf * w3 * w3, kf * w4 * w4
+    thrust = f1 + f2 + f3 + f4
+    x, y, z = _ALPHA_X, _ALPHA_Y, _ALPHA_Z
+    return (
+        thrust,
+        thrust * k[_INV_M],
+        k[x] * f1 + k[x + 1] * f2 + k[x + 2] * f3 + k[x + 3] * f4,
+        k[y] * f1 + k[y + 1] * f2 + k[y + 2] * f3 + k[y + 3] * f4,
+        k[z] * f1 + k[z + 1] * f2 + k[z + 2] * f3 + k[z + 3] * f4,
+    )
+
+
+@kernel(f"UniTuple({_F}, 10)({', '.join([_F] * 17)}, float64[::1])")
+def rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust_m_s2, alpha_x, alpha_y, alpha_z, wind_x, wind_y, wind_z, k):
+    """The derivatives of velocity, twice the quaternion's (the 1/2 goes into the step sizes),
+    and body rates: the body z axis (third column of R(q)), the acceleration along it less
+    gravity (and linear drag against the wind), 2 q' = q * (0, w), and Euler's equations
+    divided by the inertia (``k``: :meth:`Quadrotor._airframe_constants`)."""
+    b3x = 2.0 * (qx * qz + qw * qy)
+    b3y = 2.0 * (qy * qz - qw * qx)
+    b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+    ax, ay, az = thrust_m_s2 * b3x, thrust_m_s2 * b3y, thrust_m_s2 * b3z - k[_G]
+    if k[_DRAG] != 0.0:  # linear drag against the air (skipped when off: it would add zeros)
+        drag_per_mass = k[_DRAG_PER_MASS]
+        ax -= drag_per_mass * (vx - wind_x)
+        ay -= drag_per_mass * (vy - wind_y)
+        az -= drag_per_mass * (vz - wind_z)
+    return (
+        ax, ay, az,
+        -(qx * p + qy * q + qz * r),
+        qw * p + qy * r - qz * q,
+        qw * q - qx * r + qz * p,
+        qw * r + qx * q - qy * p,
+        alpha_x - k[_GYRO_X] * q * r,
+        alpha_y - k[_GYRO_Y] * p * r,
+        alpha_z - k[_GYRO_Z] * p * q,
+    )
+
+
 @kernel("boolean(float64[::1], float64, float64, float64, float64, float64[::1], float64[::1])")
 def rk4_step(x, c1, c2, c3, c4, k, air):
     """One RK4 step of the rigid body in place on ``x`` (the layout above) under rotor speed
     commands ``c1..c4`` (rad/s; clipped to the motor's range, NaN as 0). ``k`` holds the
-    airframe constants :meth:`Quadrotor._build_rigid_body` derives, ``air`` the wind at
+    airframe constants (:meth:`Quadrotor._airframe_constants`) and the step's, ``air`` the wind at
     ``t``, ``t + h/2`` and ``t + h`` (9 values, zeros in still air). Returns False, leaving
     ``x`` as it was, if the result is not finite.
 
-    The stages and both rotor wrenches are the ``wrench`` and ``rigid_body`` closures of
-    :meth:`Quadrotor._build_rigid_body` written out, operation for operation (tests hold
-    them to the bit).
+    The rotor speeds obey a linear first-order lag under a held command, so they are
+    advanced exactly and fed to the classical RK4 stages at ``t``, ``t + h/2`` and
+    ``t + h``. The stages form 2 q' (:func:`rigid_body`), so the quaternion's step sizes are
+    halved instead (``h/4``, ``h/2``, ``h/12``): scaling by a power of two is exact.
     """
-    (kf, inv_m, g, gyro_x, gyro_y, gyro_z, drag, drag_per_mass, ax_1, ax_2, ax_3, ax_4, ay_1, ay_2, ay_3, ay_4,
-     az_1, az_2, az_3, az_4, h, dh, de, w_max) = (
-        k[0], k[1], k[2], k[3], k[4], k[5], k[6] != 0.0, k[7], k[8], k[9], k[10], k[11], k[12], k[13], k[14],
-        k[15], k[16], k[17], k[18], k[19], k[20], k[21], k[22], k[23])
+    h, dh, de, w_max = k[_H], k[_DECAY_HALF], k[_DECAY_FULL], k[_W_MAX]
     c1 = 0.0 if not c1 > 0.0 else w_max if c1 > w_max else c1
     c2 = 0.0 if not c2 > 0.0 else w_max if c2 > w_max else c2
     c3 = 0.0 if not c3 > 0.0 else w_max if c3 > w_max else c3
     c4 = 0.0 if not c4 > 0.0 else w_max if c4 > w_max else c4
     px, py, pz, vx, vy, vz, qw, qx, qy, qz = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9]
     p, q, r, w1, w2, w3, w4 = x[10], x[11], x[12], x[13], x[14], x[15], x[16]
-    m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
-    e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
-    # Thrust per mass and angular accelerations at t (the previous step's end, kept),
-    # t + h/2 (stages 2 and 3) and t + h: wrench(m1..m4) and wrench(e1..e4).
+    # The rotors' wrench at t (kept from the previous step's end), t + h/2 and t + h.
     a1, x1, y1, z1 = x[17], x[18], x[19], x[20]
-    f1, f2, f3, f4 = kf * m1 * m1, kf * m2 * m2, kf * m3 * m3, kf * m4 * m4
-    am = (f1 + f2 + f3 + f4) * inv_m
-    xm = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
-    ym = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
-    zm = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
-    f1, f2, f3, f4 = kf * e1 * e1, kf * e2 * e2, kf * e3 * e3, kf * e4 * e4
-    thrust_end_n = f1 + f2 + f3 + f4
-    ae = thrust_end_n * inv_m
-    xe = ax_1 * f1 + ax_2 * f2 + ax_3 * f3 + ax_4 * f4
-    ye = ay_1 * f1 + ay_2 * f2 + ay_3 * f3 + ay_4 * f4
-    ze = az_1 * f1 + az_2 * f2 + az_3 * f3 + az_4 * f4
-    hh = 0.5 * h
-    h6 = h / 6.0
-    # The same step sizes for the quaternion, halved: the stages form 2 q' (see
-    # _build_rigid_body).
+    _, am, xm, ym, zm = rotor_wrench(c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh,
+                                     c4 + (w4 - c4) * dh, k)
+    e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
+    thrust_end_n, ae, xe, ye, ze = rotor_wrench(e1, e2, e3, e4, k)
+    hh, h6 = 0.5 * h, h / 6.0
     qh, qhh, qh6 = 0.5 * h, 0.25 * h, h / 12.0
-    # Classical RK4 stages; each stage's velocity is the position derivative. In each:
-    # the body z axis (third column of R(q)), the acceleration along it less gravity (and
-    # drag against the air), 2 q' = q * (0, w), and Euler's equations.
     # stage 1, at t
-    b3x, b3y, b3z = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
-    ax1, ay1, az1 = a1 * b3x, a1 * b3y, a1 * b3z - g
-    if drag:
-        ax1 -= drag_per_mass * (vx - air[0])
-        ay1 -= drag_per_mass * (vy - air[1])
-        az1 -= drag_per_mass * (vz - air[2])
-    dw1 = -(qx * p + qy * q + qz * r)
-    dx1 = qw * p + qy * r - qz * q
-    dy1 = qw * q - qx * r + qz * p
-    dz1 = qw * r + qx * q - qy * p
-    dp1, dq1, dr1 = x1 - gyro_x * q * r, y1 - gyro_y * p * r, z1 - gyro_z * p * q
+    ax1, ay1, az1, dw1, dx1, dy1, dz1, dp1, dq1, dr1 = rigid_body(
+        vx, vy, vz, qw, qx, qy, qz, p, q, r, a1, x1, y1, z1, air[0], air[1], air[2], k)
     # stage 2, at t + h/2 along stage 1
     vx2, vy2, vz2 = vx + hh * ax1, vy + hh * ay1, vz + hh * az1
-    sw, sx, sy, sz = qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1
-    sp, sq, sr = p + hh * dp1, q + hh * dq1, r + hh * dr1
-    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-    ax2, ay2, az2 = am * b3x, am * b3y, am * b3z - g
-    if drag:
-        ax2 -= drag_per_mass * (vx2 - air[3])
-        ay2 -= drag_per_mass * (vy2 - air[4])
-        az2 -= drag_per_mass * (vz2 - air[5])
-    dw2 = -(sx * sp + sy * sq + sz * sr)
-    dx2 = sw * sp + sy * sr - sz * sq
-    dy2 = sw * sq - sx * sr + sz * sp
-    dz2 = sw * sr + sx * sq - sy * sp
-    dp2, dq2, dr2 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+    ax2, ay2, az2, dw2, dx2, dy2, dz2, dp2, dq2, dr2 = rigid_body(
+        vx2, vy2, vz2, qw + qhh * dw1, qx + qhh * dx1, qy + qhh * dy1, qz + qhh * dz1,
+        p + hh * dp1, q + hh * dq1, r + hh * dr1, am, xm, ym, zm, air[3], air[4], air[5], k)
     # stage 3, at t + h/2 along stage 2
     vx3, vy3, vz3 = vx + hh * ax2, vy + hh * ay2, vz + hh * az2
-    sw, sx, sy, sz = qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2
-    sp, sq, sr = p + hh * dp2, q + hh * dq2, r + hh * dr2
-    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-    ax3, ay3, az3 = am * b3x, am * b3y, am * b3z - g
-    if drag:
-        ax3 -= drag_per_mass * (vx3 - air[3])
-        ay3 -= drag_per_mass * (vy3 - air[4])
-        az3 -= drag_per_mass * (vz3 - air[5])
-    dw3 = -(sx * sp + sy * sq + sz * sr)
-    dx3 = sw * sp + sy * sr - sz * sq
-    dy3 = sw * sq - sx * sr + sz * sp
-    dz3 = sw * sr + sx * sq - sy * sp
-    dp3, dq3, dr3 = xm - gyro_x * sq * sr, ym - gyro_y * sp * sr, zm - gyro_z * sp * sq
+    ax3, ay3, az3, dw3, dx3, dy3, dz3, dp3, dq3, dr3 = rigid_body(
+        vx3, vy3, vz3, qw + qhh * dw2, qx + qhh * dx2, qy + qhh * dy2, qz + qhh * dz2,
+        p + hh * dp2, q + hh * dq2, r + hh * dr2, am, xm, ym, zm, air[3], air[4], air[5], k)
     # stage 4, at t + h along stage 3
     vx4, vy4, vz4 = vx + h * ax3, vy + h * ay3, vz + h * az3
-    sw, sx, sy, sz = qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3
-    sp, sq, sr = p + h * dp3, q + h * dq3, r + h * dr3
-    b3x, b3y, b3z = 2.0 * (sx * sz + sw * sy), 2.0 * (sy * sz - sw * sx), 1.0 - 2.0 * (sx * sx + sy * sy)
-    ax4, ay4, az4 = ae * b3x, ae * b3y, ae * b3z - g
-    if drag:
-        ax4 -= drag_per_mass * (vx4 - air[6])
-        ay4 -= drag_per_mass * (vy4 - air[7])
-        az4 -= drag_per_mass * (vz4 - air[8])
-    dw4 = -(sx * sp + sy * sq + sz * sr)
-    dx4 = sw * sp + sy * sr - sz * sq
-    dy4 = sw * sq - sx * sr + sz * sp
-    dz4 = sw * sr + sx * sq - sy * sp
-    dp4, dq4, dr4 = xe - gyro_x * sq * sr, ye - gyro_y * sp * sr, ze - gyro_z * sp * sq
+    ax4, ay4, az4, dw4, dx4, dy4, dz4, dp4, dq4, dr4 = rigid_body(
+        vx4, vy4, vz4, qw + qh * dw3, qx + qh * dx3, qy + qh * dy3, qz + qh * dz3,
+        p + h * dp3, q + h * dq3, r + h * dr3, ae, xe, ye, ze, air[6], air[7], air[8], k)
     qw += qh6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)
     qx += qh6 * (dx1 + 2.0 * (dx2 + dx3) + dx4)
     qy += qh6 * (dy1 + 2.0 * (dy2 + dy3) + dy4)
@@ -211,7 +206,6 @@ def rk4_step(x, c1, c2, c3, c4, k, air):
         x[i] = out[i]
     x[17], x[18], x[19], x[20], x[21] = ae, xe, ye, ze, thrust_end_n
     return True
-
 
 @dataclass(frozen=True)
 class SafetyLimits:
@@ -249,11 +243,10 @@ class Quadrotor:
         self.limits = limits
         alloc = airframe.allocation_matrix()
         self._alloc = tuple(tuple(float(v) for v in row) for row in alloc)
-        self._wrench, self._rigid_body = self._build_rigid_body()
         decay_half = math.exp(-0.5 * dt_s / airframe.motor_time_constant_s)
         decay_full = math.exp(-dt_s / airframe.motor_time_constant_s)
-        # rk4_step's constants, in its order
-        self._k = np.array((*self._constants, dt_s, decay_half, decay_full, airframe.max_rotor_speed_rad_s))
+        # rk4_step's constants, in its order (_KF ... _W_MAX)
+        self._k = np.array((*self._airframe_constants(), dt_s, decay_half, decay_full, airframe.max_rotor_speed_rad_s))
         self._air = np.zeros(9)  # the wind at t, t + h/2, t + h (zero in still air)
         self._air_moves = airframe.drag_coefficient_n_s_m != 0.0 and self.wind != Wind()
         self._x = np.zeros(_STEP_SIZE)
@@ -297,7 +290,7 @@ class Quadrotor:
         self._thrust_n = self.airframe.thrust_coefficient_n_s2 * sum(x * x for x in w)
         self._x[:_STATE_SIZE] = self._s
         # What the rotors produce at the start of the next step; step() keeps it from its end.
-        self._x[_START_WRENCH] = self._wrench(*self._s[13:17])[1:]
+        self._x[_START_WRENCH] = rotor_wrench(*self._s[13:17], self._k)[1:]
         lift_n = self._thrust_n * (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
         self._on_ground = (
             self.ground_z_m is not None and self._s[2] <= self.ground_z_m and lift_n < self.airframe.weight_n
@@ -348,70 +341,19 @@ class Quadrotor:
 
     # -- dynamics --------------------------------------------------------------------------
 
-    def _build_rigid_body(self):
-        """Closures over the airframe constants for the hot path.
-
-        ``wrench(w1..w4)`` gives, for rotor speeds, the collective thrust (N), the thrust
-        per mass (m/s^2) and the body angular accelerations the rotor torques alone cause
-        (``I^-1 tau``, rad/s^2). The allocation rows are divided by the inertia, and the
-        gyroscopic coefficients too, here, once, rather than in each of the four RK4 stages.
-        ``rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust_m_s2, alpha_x, alpha_y,
-        alpha_z, wind)`` gives the derivatives of velocity, twice the quaternion's, and body
-        rates. The quaternion's factor 1/2 goes into the RK4 step sizes instead (``h/4``,
-        ``h/2``, ``h/12``): scaling by a power of two is exact, so the result is the same to
-        the bit and each stage saves the products.
-        """
+    def _airframe_constants(self) -> tuple[float, ...]:
+        """:func:`rotor_wrench`'s and :func:`rigid_body`'s constants, the first 20 of
+        :func:`rk4_step`'s: the allocation rows are divided by the inertia, and the gyroscopic
+        coefficients too, here, once, rather than in each of the four RK4 stages."""
         af = self.airframe
-        kf = af.thrust_coefficient_n_s2
         inv_m = 1.0 / af.mass_kg
         ixx, iyy, izz = af.inertia_kg_m2
         # Euler's equations divided by the inertia: p' = tau_x / Ixx - (Izz - Iyy) / Ixx q r, ...
-        gyro_x, gyro_y, gyro_z = (izz - iyy) / ixx, (ixx - izz) / iyy, (iyy - ixx) / izz
-        g = af.gravity_m_s2
-        drag = af.drag_coefficient_n_s_m != 0.0
-        drag_per_mass = af.drag_coefficient_n_s_m * inv_m
+        gyro = ((izz - iyy) / ixx, (ixx - izz) / iyy, (iyy - ixx) / izz)
         _, row_x, row_y, row_z = self._alloc
-        (ax1, ax2, ax3, ax4) = (a / ixx for a in row_x)
-        (ay1, ay2, ay3, ay4) = (a / iyy for a in row_y)
-        (az1, az2, az3, az4) = (a / izz for a in row_z)
-        # The same constants for rk4_step(), which writes both closures out.
-        self._constants = (kf, inv_m, g, gyro_x, gyro_y, gyro_z, float(drag), drag_per_mass,
-                           ax1, ax2, ax3, ax4, ay1, ay2, ay3, ay4, az1, az2, az3, az4)
-
-        def wrench(w1, w2, w3, w4):
-            f1, f2, f3, f4 = kf * w1 * w1, kf * w2 * w2, kf * w3 * w3, kf * w4 * w4
-            thrust = f1 + f2 + f3 + f4
-            return (
-                thrust,
-                thrust * inv_m,
-                ax1 * f1 + ax2 * f2 + ax3 * f3 + ax4 * f4,
-                ay1 * f1 + ay2 * f2 + ay3 * f3 + ay4 * f4,
-                az1 * f1 + az2 * f2 + az3 * f3 + az4 * f4,
-            )
-
-        def rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust_m_s2, alpha_x, alpha_y, alpha_z, wind):
-            # body z axis in the world frame: third column of R(q)
-            b3x = 2.0 * (qx * qz + qw * qy)
-            b3y = 2.0 * (qy * qz - qw * qx)
-            b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
-            ax, ay, az = thrust_m_s2 * b3x, thrust_m_s2 * b3y, thrust_m_s2 * b3z - g
-            if drag:  # linear drag against the air (skipped when off: it would add zeros)
-                ax -= drag_per_mass * (vx - wind[0])
-                ay -= drag_per_mass * (vy - wind[1])
-                az -= drag_per_mass * (vz - wind[2])
-            return (
-                ax, ay, az,
-                # 2 q' = q * (0, w); the 1/2 is applied by step() and derivative()
-                -qx * p - qy * q - qz * r,
-                qw * p + qy * r - qz * q,
-                qw * q - qx * r + qz * p,
-                qw * r + qx * q - qy * p,
-                alpha_x - gyro_x * q * r,
-                alpha_y - gyro_y * p * r,
-                alpha_z - gyro_z * p * q,
-            )
-
-        return wrench, rigid_body
+        return (af.thrust_coefficient_n_s2, inv_m, af.gravity_m_s2, *gyro, float(af.drag_coefficient_n_s_m != 0.0),
+                af.drag_coefficient_n_s_m * inv_m, *(a / ixx for a in row_x), *(a / iyy for a in row_y),
+                *(a / izz for a in row_z))
 
     def derivative(self, s, cmd, wind: Vec3 = ZERO3) -> tuple[float, ...]:
         """Time derivative of the 17-element state for motor speed commands ``cmd`` (rad/s).
@@ -420,7 +362,8 @@ class Quadrotor:
         rotor speeds (4). Forces and torques as in the module docstring.
         """
         inv_tau = 1.0 / self.airframe.motor_time_constant_s
-        rest = list(self._rigid_body(*s[3:13], *self._wrench(*s[13:17])[1:], wind))
+        k = self._k
+        rest = list(rigid_body(*s[3:13], *rotor_wrench(*s[13:17], k)[1:], *wind, k))
         rest[3:7] = (0.5 * d for d in rest[3:7])  # rigid_body returns 2 q'
         return (s[3], s[4], s[5], *rest, *((c - w) * inv_tau for c, w in zip(cmd, s[13:17])))
 

@@ -20,12 +20,14 @@ from flightctl.controllers.base import desired_axes, euler_angles_of_axes, euler
 from flightctl.controllers.lqr import flat_reference_state
 from flightctl.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
-from sim_bridge.plant import ExitStatus, Quadrotor, Wind
+from sim_bridge.plant import ExitStatus, Quadrotor, Wind, rigid_body, rotor_wrench
 
 
-def closure_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float):
-    """One RK4 step as Quadrotor.step computed it before its stages were written out: through
-    the ``_wrench`` and ``_rigid_body`` closures, which derivative() still uses."""
+def interpreted_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float):
+    """One RK4 step assembled here from the plant's stage functions run by the interpreter
+    (``py_func``: the same source as the compiled ``rigid_body`` and ``rotor_wrench``), the
+    classical RK4 sums written independently of ``rk4_step``."""
+    k = quad._k
     w_max = quad.airframe.max_rotor_speed_rad_s
     c1, c2, c3, c4 = (0.0 if not c > 0.0 else w_max if c > w_max else c for c in cmd)
     h = quad.dt_s
@@ -35,7 +37,14 @@ def closure_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float)
     de = math.exp(-h / quad.airframe.motor_time_constant_s)
     m1, m2, m3, m4 = c1 + (w1 - c1) * dh, c2 + (w2 - c2) * dh, c3 + (w3 - c3) * dh, c4 + (w4 - c4) * dh
     e1, e2, e3, e4 = c1 + (w1 - c1) * de, c2 + (w2 - c2) * de, c3 + (w3 - c3) * de, c4 + (w4 - c4) * de
-    f, wrench = quad._rigid_body, quad._wrench
+
+    def f(*args):
+        *rest, air = args
+        return tuple(map(float, rigid_body.py_func(*rest, *air, k)))
+
+    def wrench(*w):
+        return tuple(map(float, rotor_wrench.py_func(*w, k)))
+
     a1, x1, y1, z1 = start_wrench
     _, am, xm, ym, zm = wrench(m1, m2, m3, m4)
     _, ae, xe, ye, ze = wrench(e1, e2, e3, e4)
@@ -78,9 +87,9 @@ def closure_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float)
     ("x", (1.43e-5, 1.43e-5, 2.89e-5), 0.005, Wind((0.5, -0.2, 0.1), (1.0, 0.5, -0.3), 0.2, 0.5)),
     ("plus", (1.43e-5, 1.7e-5, 2.89e-5), 0.0, None),  # every gyroscopic term non-zero
 ], ids=["x-still", "x-drag-gust", "plus-asymmetric"])
-def test_plant_step_equals_its_closures_to_the_bit(layout, inertia, drag, wind):
+def test_compiled_plant_step_equals_its_stages_interpreted_to_the_bit(layout, inertia, drag, wind):
     # A tumbling vehicle under random commands, beyond both ends of the motor range, for
-    # 1500 steps: the written-out stages must equal the closures' step exactly.
+    # 1500 steps: the compiled step must equal the interpreted stages' step exactly.
     airframe = Airframe(0.030, inertia, 0.046, 2.3e-8, 0.00699, 2500.0, 0.03, layout, 9.81, drag)
     quad = Quadrotor(airframe, wind=wind, ground_z_m=None)
     quad.reset((0.0, 0.0, 1.0), (0.1, 0.2, -0.3), (0.9, 0.3, -0.2, 0.1), (1.0, -2.0, 0.5))
@@ -91,7 +100,7 @@ def test_plant_step_equals_its_closures_to_the_bit(layout, inertia, drag, wind):
         command = tuple(hover * rnd.uniform(-0.2, 1.6) for _ in range(4))
         t_s = quad.t_s
         assert quad.step(command) is ExitStatus.RUNNING
-        s, start_wrench = closure_step(quad, s, start_wrench, command, t_s)
+        s, start_wrench = interpreted_step(quad, s, start_wrench, command, t_s)
         assert repr(quad.state_vector()) == repr(tuple(s))
         assert quad.start_wrench == start_wrench
 

@@ -92,6 +92,19 @@ class LQR:
         return fast_new(Wrench, (thrust_n, (tx, ty, tz)))
 
 
+@kernel("UniTuple(float64, 3)(float64, float64, float64, float64, float64)")
+def euler_rates(roll, pitch, p, q, r):
+    """Body rates to Z-Y-X Euler angle rates, cos pitch floored at the singularity
+    (flightctl.controllers.base.euler_rates, compiled for the kernels here)."""
+    sr, cr = sin(roll), cos(roll)
+    cp = cos(pitch)
+    if -1e-6 < cp < 1e-6:
+        cp = 1e-6 if cp >= 0.0 else -1e-6
+    tp = sin(pitch) / cp
+    qs_rc = q * sr + r * cr
+    return p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
+
+
 @kernel("UniTuple(float64, 10)(float64, float64, float64, UniTuple(float64, 3), UniTuple(float64, 3), float64, "
         "float64)")
 def flat_reference_state(
@@ -133,14 +146,8 @@ def flat_reference_state(
     pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     roll = atan2(b2z, b3z)
     yaw = atan2(b1y, b1x)
-    # euler_rates: body rates to Z-Y-X angle rates (cos pitch floored at the singularity)
-    sr, cr = sin(roll), cos(roll)
-    cp = cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return (f_norm, b3z, roll, pitch, yaw, p + qs_rc * tp, q * cr - r * sr, qs_rc / cp, b3x, b3y)
+    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    return (f_norm, b3z, roll, pitch, yaw, droll, dpitch, dyaw, b3x, b3y)
 
 
 # lqr_wrench's constants, one float64 array: these scalars, then the 12 block gains (zeros
@@ -171,13 +178,7 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
     sin_pitch = 2.0 * (qw * qy - qz * qx)
     pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     yaw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    sr, cr = sin(roll), cos(roll)
-    cp = cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    droll, dpitch, dyaw = p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
+    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
     if has_position:
         ex, ey, ez = px - rx, py - ry, pz - rz
         norm = sqrt(ex * ex + ey * ey + ez * ez)
