@@ -35,9 +35,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import asin as _asin
+from math import atan as _atan
+from math import cos as _cos
+from math import hypot as _hypot
+from math import sin as _sin
+from math import sqrt as _sqrt
 
 from flightctl.controllers.base import euler_angles_and_rates
-from flightctl.types import Reference, VehicleState, Wrench
+from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 from sim_bridge.rotation import Vec3
 
@@ -79,65 +85,68 @@ class LuukkonenPD:
         pass
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
-        # min()/max() are written as comparisons (same results, NaN included): in CPython
-        # 3.11 a builtin min/max call costs ~0.3 us, and this runs on every tick.
-        af = self.airframe
+        # Written for the tick's cost in CPython 3.11, operation for operation the seed's law
+        # (tests/test_speed_equivalence.py holds it to the textbook form and to recorded
+        # ticks): NamedTuples unpacked rather than read by field name, the gains read from
+        # one tuple, min()/max() written as comparisons (same results, NaN included; a
+        # builtin call costs ~0.3 us) and the result built by fast_new.
+        af, gains = self.airframe, self.gains
         m, g = af.mass_kg, af.gravity_m_s2
-        gains = self.gains
-        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
-        p = state.position_m
-        v = state.velocity_m_s
-        ref_p = reference.position_m if reference.position_m is not None else p
-        ref_v = reference.velocity_m_s if reference.velocity_m_s is not None else (0.0, 0.0, 0.0)
-        kp, kd = gains.position_kp, gains.position_kd
+        ref_position, ref_velocity, acceleration, _, _, psi_d, yaw_rate, _ = reference
+        position, velocity, attitude_q, body_rate = state
+        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(attitude_q, body_rate)
+        px, py, pz = position
+        vx, vy, vz = velocity
+        rx, ry, rz = ref_position if ref_position is not None else position
+        rvx, rvy, rvz = ref_velocity if ref_velocity is not None else (0.0, 0.0, 0.0)
+        (kpx, kpy, kpz), (kdx, kdy, kdz) = gains.position_kp, gains.position_kd
         # The body z axis in the world frame, (S_theta C_psi C_phi + S_psi S_phi,
         # S_theta S_psi C_phi - C_psi S_phi, C_theta C_phi): the third column of R(q), read
         # from the quaternion rather than through six sines and cosines of the Euler angles.
-        qw, qx, qy, qz = state.attitude_q
+        qw, qx, qy, qz = attitude_q
         b3x = 2.0 * (qx * qz + qw * qy)
         b3y = 2.0 * (qy * qz - qw * qx)
         b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
-        psi_d = reference.yaw_rad
         if self.mode == "hover":
-            dz = kd[2] * (ref_v[2] - v[2]) + kp[2] * (ref_p[2] - p[2])
+            dz = kdz * (rvz - vz) + kpz * (rz - pz)
             tilt_cos = 0.2 if 0.2 > b3z else b3z  # max(C_phi C_theta, 0.2)
             thrust = (g + dz) * m / tilt_cos
             roll_d = pitch_d = 0.0
         else:
-            kdd = gains.position_kdd
-            a = reference.acceleration_m_s2
-            dx = kp[0] * (ref_p[0] - p[0]) + kd[0] * (ref_v[0] - v[0]) + kdd[0] * a[0]
-            dy = kp[1] * (ref_p[1] - p[1]) + kd[1] * (ref_v[1] - v[1]) + kdd[1] * a[1]
-            dz = kp[2] * (ref_p[2] - p[2]) + kd[2] * (ref_v[2] - v[2]) + kdd[2] * a[2]
+            kddx, kddy, kddz = gains.position_kdd
+            ax, ay, az = acceleration
+            dx = kpx * (rx - px) + kdx * (rvx - vx) + kddx * ax
+            dy = kpy * (ry - py) + kdy * (rvy - vy) + kddy * ay
+            dz = kpz * (rz - pz) + kdz * (rvz - vz) + kddz * az
             dzg = dz + g
             dzg_min = 0.1 * g
             dzg = dzg_min if dzg_min > dzg else dzg  # max(dz + g, 0.1 g)
             # Tilt limit: scale the horizontal demand into the cone.
-            horizontal = math.hypot(dx, dy)
+            horizontal = _hypot(dx, dy)
             max_horizontal = dzg * self._tan_tilt_max
             if horizontal > max_horizontal:
                 dx, dy = dx * max_horizontal / horizontal, dy * max_horizontal / horizontal
             thrust = m * (dx * b3x + dy * b3y + dzg * b3z)
             # d turned into the vehicle's heading frame (its measured yaw, not psi_d): Z-Y-X
             # roll and pitch tilt about that frame's axes, whatever the yaw setpoint is.
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            norm = math.sqrt(dx * dx + dy * dy + dzg * dzg)
+            cy, sy = _cos(yaw), _sin(yaw)
+            norm = _sqrt(dx * dx + dy * dy + dzg * dzg)
             sin_roll_d = (dx * sy - dy * cy) / norm
             sin_roll_d = sin_roll_d if sin_roll_d < 1.0 else 1.0  # max(-1, min(1, .)), NaN as the builtins
-            roll_d = math.asin(sin_roll_d if sin_roll_d > -1.0 else -1.0)
-            pitch_d = math.atan((dx * cy + dy * sy) / dzg)
-        akp, akd = gains.attitude_kp, gains.attitude_kd
+            roll_d = _asin(sin_roll_d if sin_roll_d > -1.0 else -1.0)
+            pitch_d = _atan((dx * cy + dy * sy) / dzg)
+        (akp_roll, akp_pitch, akp_yaw), (akd_roll, akd_pitch, akd_yaw) = gains.attitude_kp, gains.attitude_kd
         ixx, iyy, izz = af.inertia_kg_m2
         # Angle errors wrapped to [-pi, pi) (sim_bridge.rotation.wrap_pi written out: three
         # calls cost more than the arithmetic).
         e_roll = (roll_d - roll + _PI) % _TWO_PI - _PI
         e_pitch = (pitch_d - pitch + _PI) % _TWO_PI - _PI
         e_yaw = (psi_d - yaw + _PI) % _TWO_PI - _PI
-        return Wrench(
+        return fast_new(Wrench, (
             0.0 if 0.0 > thrust else thrust,
             (
-                (akd[0] * (0.0 - droll) + akp[0] * e_roll) * ixx,
-                (akd[1] * (0.0 - dpitch) + akp[1] * e_pitch) * iyy,
-                (akd[2] * (reference.yaw_rate_rad_s - dyaw) + akp[2] * e_yaw) * izz,
+                (akd_roll * (0.0 - droll) + akp_roll * e_roll) * ixx,
+                (akd_pitch * (0.0 - dpitch) + akp_pitch * e_pitch) * iyy,
+                (akd_yaw * (yaw_rate - dyaw) + akp_yaw * e_yaw) * izz,
             ),
-        )
+        ))
