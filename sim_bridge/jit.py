@@ -19,5 +19,20 @@ import numba
 
 
 def kernel(signature: str):
-    """``numba.njit`` for one signature, cached on disk, without the GIL held."""
-    return numba.njit(signature, cache=True, nogil=True)
+    """``numba.njit`` for one signature, cached on disk, without the GIL held.
+
+    The cache goes beside the source (``__pycache__``), else under the user's cache directory,
+    or where ``NUMBA_CACHE_DIR`` says. With none of them writable (a read-only install run
+    by a user without a home, say) numba refuses to cache; the function is then compiled
+    again at each start (a few seconds) rather than the import failing.
+    """
+
+    def compile_(fn):
+        try:
+            return numba.njit(signature, cache=True, nogil=True)(fn)
+        except RuntimeError as exc:  # "cannot cache function ...: no locator available for file ..."
+            if "cannot cache" not in str(exc):
+                raise
+            return numba.njit(signature, nogil=True)(fn)
+
+    return compile_

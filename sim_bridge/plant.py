@@ -237,7 +237,7 @@ class Quadrotor:
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0 (got {dt_s})")
         self.airframe = airframe
-        self.dt_s = dt_s
+        self._dt_s = float(dt_s)
         self.wind = wind or Wind()
         self.ground_z_m = ground_z_m
         self.limits = limits
@@ -254,6 +254,11 @@ class Quadrotor:
         self.status = ExitStatus.RUNNING
         self._s: list[float] = []
         self.reset()
+
+    @property
+    def dt_s(self) -> float:
+        """The fixed step (s), set at construction (the step's constants are derived from it)."""
+        return self._dt_s
 
     @property
     def limits(self) -> SafetyLimits:

@@ -21,6 +21,12 @@ from flightctl.controllers.lqr import flat_reference_state
 from flightctl.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, Wind, rigid_body, rotor_wrench
+from sim_bridge.rotation import wrap_pi
+
+
+def _interpreted(kernel):
+    """A compiled kernel's own source run by the interpreter (itself under NUMBA_DISABLE_JIT)."""
+    return getattr(kernel, "py_func", kernel)
 
 
 def interpreted_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: float):
@@ -40,10 +46,10 @@ def interpreted_step(quad: Quadrotor, s: list[float], start_wrench, cmd, t_s: fl
 
     def f(*args):
         *rest, air = args
-        return tuple(map(float, rigid_body.py_func(*rest, *air, k)))
+        return tuple(map(float, _interpreted(rigid_body)(*rest, *air, k)))
 
     def wrench(*w):
-        return tuple(map(float, rotor_wrench.py_func(*w, k)))
+        return tuple(map(float, _interpreted(rotor_wrench)(*w, k)))
 
     a1, x1, y1, z1 = start_wrench
     _, am, xm, ym, zm = wrench(m1, m2, m3, m4)
@@ -123,6 +129,18 @@ def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers
         assert flat_reference_state(m, g, min_force_z_n, acceleration, jerk, yaw_rad, yaw_rate) == expected
 
 
+def test_lqr_compiled_angle_wrap_equals_wrap_pi():
+    # The LQR's kernels wrap angle errors with their own compiled wrap_pi (numba's float
+    # modulo); against sim_bridge.rotation.wrap_pi at the edges of each branch and beyond.
+    from flightctl.controllers.lqr import wrap_pi as compiled_wrap_pi
+
+    rnd = random.Random(13)
+    edges = [k * math.pi + d for k in range(-5, 6) for d in (0.0, 1e-15, -1e-15, 4e-16, -4e-16)]
+    values = edges + [rnd.uniform(-12.0, 12.0) for _ in range(20000)] + [0.0, -0.0, math.nan, math.inf, -math.inf]
+    for a in values:
+        assert repr(compiled_wrap_pi(a)) == repr(wrap_pi(a))
+
+
 def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():
     # lqr_wrench is numba-compiled (sim_bridge.jit, no fastmath); py_func is the same lines
     # run by CPython. Random states (tumbling, inverted, far from the reference) and
@@ -144,7 +162,7 @@ def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():
         wrenches = []
         for controller in (block_sparse, full):
             compiled = lqr_wrench(*args, controller._constants)
-            assert repr(compiled) == repr(tuple(map(float, lqr_wrench.py_func(*args, controller._constants))))
+            assert repr(compiled) == repr(tuple(map(float, _interpreted(lqr_wrench)(*args, controller._constants))))
             wrenches.append(compiled)
         # the 48 products of a block-sparse K: the 12, plus entries within 1e-9 of zero
         assert wrenches[0] == pytest.approx(wrenches[1], rel=1e-6, abs=1e-9)

@@ -92,6 +92,12 @@ class LQR:
         return fast_new(Wrench, (thrust_n, (tx, ty, tz)))
 
 
+@kernel("float64(float64)")
+def wrap_pi(angle_rad):
+    """``angle_rad`` wrapped to [-pi, pi): sim_bridge.rotation.wrap_pi, compiled for the kernels here."""
+    return (angle_rad + _PI) % _TWO_PI - _PI
+
+
 @kernel("UniTuple(float64, 3)(float64, float64, float64, float64, float64)")
 def euler_rates(roll, pitch, p, q, r):
     """Body rates to Z-Y-X Euler angle rates, cos pitch floored at the singularity
@@ -206,10 +212,7 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
         roll_r = -asin(-1.0 if ty < -1.0 else 1.0 if ty > 1.0 else ty)
         pitch_r = atan2(tx, cos_tilt_ref)
     # The error state e = x - x_ref in seed 000's order, angles wrapped to [-pi, pi)
-    # (sim_bridge.rotation.wrap_pi).
-    e_roll = (roll - roll_r + _PI) % _TWO_PI - _PI
-    e_pitch = (pitch - pitch_r + _PI) % _TWO_PI - _PI
-    e_yaw = (yaw - yaw_r + _PI) % _TWO_PI - _PI
+    e_roll, e_pitch, e_yaw = wrap_pi(roll - roll_r), wrap_pi(pitch - pitch_r), wrap_pi(yaw - yaw_r)
     e_droll, e_dpitch, e_dyaw = droll - droll_r, dpitch - dpitch_r, dyaw - dyaw_r
     # Each input splits into a translational part (position and velocity errors) and
     # a rotational part (angle and rate errors).
