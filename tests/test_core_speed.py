@@ -132,13 +132,48 @@ def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers
 def test_lqr_compiled_angle_wrap_equals_wrap_pi():
     # The LQR's kernels wrap angle errors with their own compiled wrap_pi (numba's float
     # modulo); against sim_bridge.rotation.wrap_pi at the edges of each branch and beyond.
-    from flightctl.controllers.lqr import wrap_pi as compiled_wrap_pi
+    from flightctl.controllers.kernels import wrap_pi as compiled_wrap_pi
 
     rnd = random.Random(13)
     edges = [k * math.pi + d for k in range(-5, 6) for d in (0.0, 1e-15, -1e-15, 4e-16, -4e-16)]
     values = edges + [rnd.uniform(-12.0, 12.0) for _ in range(20000)] + [0.0, -0.0, math.nan, math.inf, -math.inf]
     for a in values:
         assert repr(compiled_wrap_pi(a)) == repr(wrap_pi(a))
+
+
+def test_compiled_euler_helpers_equal_the_interpreted_ones_to_the_bit():
+    from flightctl.controllers.base import euler_angles_and_rates
+    from flightctl.controllers.kernels import euler_angles, euler_rates
+
+    rnd = random.Random(14)
+    for i in range(5000):
+        q = [rnd.gauss(0.0, 1.0) for _ in range(4)]
+        if i % 50 == 0:  # at the pitch singularity: nose straight up or down
+            q = [1.0, 0.0, rnd.choice((1.0, -1.0)), 0.0]
+        n = math.sqrt(sum(c * c for c in q))
+        q = tuple(c / n for c in q)
+        rates = tuple(rnd.uniform(-10.0, 10.0) for _ in range(3))
+        angles, angle_rates = euler_angles_and_rates(q, rates)
+        assert repr(euler_angles(*q)) == repr(angles)
+        assert repr(euler_rates(angles[0], angles[1], *rates)) == repr(angle_rates)
+
+
+@pytest.mark.parametrize("mode", ["tracking", "hover"])
+def test_luukkonen_compiled_tick_equals_its_source_interpreted_to_the_bit(mode):
+    from flightctl.controllers.luukkonen import LuukkonenGains, LuukkonenPD, luukkonen_wrench
+
+    airframe = Airframe(0.030, (1.43e-5, 1.43e-5, 2.89e-5), 0.046, 2.3e-8, 0.00699, 2500.0, 0.03, "x", 9.81, 0.0)
+    gains = LuukkonenGains((1.5, 1.5, 30.0), (2.5, 2.5, 10.0), (1.0, 1.0, 1.0), (6.0, 6.0, 6.0), (1.75, 1.75, 1.75))
+    controller = LuukkonenPD(airframe, gains, mode=mode)
+    rnd = random.Random(15)
+    for _ in range(4000):
+        q = [rnd.gauss(0.0, 1.0) for _ in range(4)]
+        n = math.sqrt(sum(c * c for c in q))
+        args = (*(rnd.uniform(-3.0, 3.0) for _ in range(6)), *(c / n for c in q),
+                *(rnd.uniform(-8.0, 8.0) for _ in range(3)), *(rnd.uniform(-3.0, 3.0) for _ in range(6)),
+                *(rnd.uniform(-15.0, 15.0) for _ in range(3)), rnd.uniform(-4.0, 4.0), rnd.uniform(-2.0, 2.0))
+        compiled = luukkonen_wrench(*args, controller._constants)
+        assert repr(compiled) == repr(tuple(map(float, _interpreted(luukkonen_wrench)(*args, controller._constants))))
 
 
 def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():

@@ -32,10 +32,9 @@ import numpy as np
 from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
 from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
+from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
 from sim_bridge.jit import kernel
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi  # as in wrap_pi
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
@@ -90,25 +89,6 @@ class LQR:
             ref_velocity is not None, rvx, rvy, rvz, ax, ay, az, jx, jy, jz, heading, yaw_rate, self._constants,
         )
         return fast_new(Wrench, (thrust_n, (tx, ty, tz)))
-
-
-@kernel("float64(float64)")
-def wrap_pi(angle_rad):
-    """``angle_rad`` wrapped to [-pi, pi): sim_bridge.rotation.wrap_pi, compiled for the kernels here."""
-    return (angle_rad + _PI) % _TWO_PI - _PI
-
-
-@kernel("UniTuple(float64, 3)(float64, float64, float64, float64, float64)")
-def euler_rates(roll, pitch, p, q, r):
-    """Body rates to Z-Y-X Euler angle rates, cos pitch floored at the singularity
-    (flightctl.controllers.base.euler_rates, compiled for the kernels here)."""
-    sr, cr = sin(roll), cos(roll)
-    cp = cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return p + qs_rc * tp, q * cr - r * sr, qs_rc / cp
 
 
 @kernel("UniTuple(float64, 10)(float64, float64, float64, UniTuple(float64, 3), UniTuple(float64, 3), float64, "
@@ -179,11 +159,7 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
     """
     f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r, b3x_r, b3y_r = flat_reference_state(
         k[_MASS], k[_GRAVITY], k[_MIN_FORCE_Z], (ax, ay, az), (jx, jy, jz), heading, yaw_rate)
-    # euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s) (flightctl.controllers.base)
-    roll = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    sin_pitch = 2.0 * (qw * qy - qz * qx)
-    pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-    yaw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    roll, pitch, yaw = euler_angles(qw, qx, qy, qz)
     droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
     if has_position:
         ex, ey, ez = px - rx, py - ry, pz - rz

@@ -35,20 +35,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from math import asin as _asin
-from math import atan as _atan
-from math import cos as _cos
-from math import hypot as _hypot
-from math import sin as _sin
-from math import sqrt as _sqrt
+from math import asin, atan, cos, sin, sqrt
 
-from flightctl.controllers.base import euler_angles_and_rates
+import numpy as np
+
+from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
 from flightctl.types import Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
+from sim_bridge.jit import kernel
 from sim_bridge.rotation import Vec3
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi  # as in wrap_pi
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -76,77 +73,96 @@ class LuukkonenPD:
         if mode not in ("tracking", "hover"):
             raise ValueError(f"mode must be 'tracking' or 'hover' (got {mode!r})")
         self.airframe = airframe
-        self.gains = gains
-        self.mode = mode
+        self._gains, self._mode = gains, mode
         self.tilt_max_rad = tilt_max_rad
-        self._tan_tilt_max = math.tan(tilt_max_rad)
+        self._constants = np.array((
+            airframe.mass_kg, airframe.gravity_m_s2, math.tan(tilt_max_rad), float(mode == "hover"),
+            *gains.position_kp, *gains.position_kd, *gains.position_kdd, *gains.attitude_kp, *gains.attitude_kd,
+            *airframe.inertia_kg_m2,
+        ), dtype=float)
+        assert self._constants.size == _CONSTANTS_SIZE
+
+    @property
+    def gains(self) -> LuukkonenGains:
+        """The gains (fixed at construction: the compiled tick reads them from one array)."""
+        return self._gains
+
+    @property
+    def mode(self) -> str:
+        return self._mode
 
     def reset(self) -> None:
         pass
 
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
-        # Written for the tick's cost in CPython 3.11, operation for operation the seed's law
-        # (tests/test_speed_equivalence.py holds it to the textbook form and to recorded
-        # ticks): NamedTuples unpacked rather than read by field name, the gains read from
-        # one tuple, min()/max() written as comparisons (same results, NaN included; a
-        # builtin call costs ~0.3 us) and the result built by fast_new.
-        af, gains = self.airframe, self.gains
-        m, g = af.mass_kg, af.gravity_m_s2
         ref_position, ref_velocity, acceleration, _, _, psi_d, yaw_rate, _ = reference
-        position, velocity, attitude_q, body_rate = state
-        (roll, pitch, yaw), (droll, dpitch, dyaw) = euler_angles_and_rates(attitude_q, body_rate)
-        px, py, pz = position
-        vx, vy, vz = velocity
-        rx, ry, rz = ref_position if ref_position is not None else position
-        rvx, rvy, rvz = ref_velocity if ref_velocity is not None else (0.0, 0.0, 0.0)
-        (kpx, kpy, kpz), (kdx, kdy, kdz) = gains.position_kp, gains.position_kd
-        # The body z axis in the world frame, (S_theta C_psi C_phi + S_psi S_phi,
-        # S_theta S_psi C_phi - C_psi S_phi, C_theta C_phi): the third column of R(q), read
-        # from the quaternion rather than through six sines and cosines of the Euler angles.
-        qw, qx, qy, qz = attitude_q
-        b3x = 2.0 * (qx * qz + qw * qy)
-        b3y = 2.0 * (qy * qz - qw * qx)
-        b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
-        if self.mode == "hover":
-            dz = kdz * (rvz - vz) + kpz * (rz - pz)
-            tilt_cos = 0.2 if 0.2 > b3z else b3z  # max(C_phi C_theta, 0.2)
-            thrust = (g + dz) * m / tilt_cos
-            roll_d = pitch_d = 0.0
-        else:
-            kddx, kddy, kddz = gains.position_kdd
-            ax, ay, az = acceleration
-            dx = kpx * (rx - px) + kdx * (rvx - vx) + kddx * ax
-            dy = kpy * (ry - py) + kdy * (rvy - vy) + kddy * ay
-            dz = kpz * (rz - pz) + kdz * (rvz - vz) + kddz * az
-            dzg = dz + g
-            dzg_min = 0.1 * g
-            dzg = dzg_min if dzg_min > dzg else dzg  # max(dz + g, 0.1 g)
-            # Tilt limit: scale the horizontal demand into the cone.
-            horizontal = _hypot(dx, dy)
-            max_horizontal = dzg * self._tan_tilt_max
-            if horizontal > max_horizontal:
-                dx, dy = dx * max_horizontal / horizontal, dy * max_horizontal / horizontal
-            thrust = m * (dx * b3x + dy * b3y + dzg * b3z)
-            # d turned into the vehicle's heading frame (its measured yaw, not psi_d): Z-Y-X
-            # roll and pitch tilt about that frame's axes, whatever the yaw setpoint is.
-            cy, sy = _cos(yaw), _sin(yaw)
-            norm = _sqrt(dx * dx + dy * dy + dzg * dzg)
-            sin_roll_d = (dx * sy - dy * cy) / norm
-            sin_roll_d = sin_roll_d if sin_roll_d < 1.0 else 1.0  # max(-1, min(1, .)), NaN as the builtins
-            roll_d = _asin(sin_roll_d if sin_roll_d > -1.0 else -1.0)
-            pitch_d = _atan((dx * cy + dy * sy) / dzg)
-        (akp_roll, akp_pitch, akp_yaw), (akd_roll, akd_pitch, akd_yaw) = gains.attitude_kp, gains.attitude_kd
-        ixx, iyy, izz = af.inertia_kg_m2
-        # Angle errors wrapped to [-pi, pi) (sim_bridge.rotation.wrap_pi written out: three
-        # calls cost more than the arithmetic).
-        e_roll = (roll_d - roll + _PI) % _TWO_PI - _PI
-        e_pitch = (pitch_d - pitch + _PI) % _TWO_PI - _PI
-        e_yaw = (psi_d - yaw + _PI) % _TWO_PI - _PI
-        return fast_new(Wrench, (
-            0.0 if 0.0 > thrust else thrust,
-            (
-                (akd_roll * (0.0 - droll) + akp_roll * e_roll) * ixx,
-                (akd_pitch * (0.0 - dpitch) + akp_pitch * e_pitch) * iyy,
-                (akd_yaw * (yaw_rate - dyaw) + akp_yaw * e_yaw) * izz,
-            ),
-        ))
+        (px, py, pz), (vx, vy, vz), (qw, qx, qy, qz), (p, q, r) = state
+        rx, ry, rz = (px, py, pz) if ref_position is None else ref_position
+        rvx, rvy, rvz = _ZERO3 if ref_velocity is None else ref_velocity
+        ax, ay, az = acceleration
+        thrust_n, tx, ty, tz = luukkonen_wrench(
+            px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz, rvx, rvy, rvz, ax, ay, az, psi_d, yaw_rate,
+            self._constants,
+        )
+        return fast_new(Wrench, (thrust_n, (tx, ty, tz)))
+
+
+# luukkonen_wrench's constants, one float64 array
+_MASS, _GRAVITY, _TAN_TILT_MAX, _HOVER = 0, 1, 2, 3
+_KP, _KD, _KDD, _ATT_KP, _ATT_KD, _INERTIA = 4, 7, 10, 13, 16, 19  # three values each
+_CONSTANTS_SIZE = 22
+
+
+@kernel("UniTuple(float64, 4)(" + ", ".join(["float64"] * 24) + ", float64[::1])")
+def luukkonen_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz, rvx, rvy, rvz, ax, ay, az, psi_d,
+                     yaw_rate, k):
+    """One tick of seed 000's law (module docstring): ``(thrust N, torque x, y, z N m)`` for
+    the state (position, velocity, attitude quaternion w x y z, body rates; world z up,
+    body FLU) and the reference (position, velocity, acceleration, yaw, yaw rate), with the
+    gains :class:`LuukkonenPD` lays out in ``k``. Compiled (sim_bridge.jit): interpreted,
+    the tick was 3-6 us, most of it bytecodes around two dozen float operations and math
+    calls; tests/test_core_speed.py holds it to its source interpreted, to the bit."""
+    m, g = k[_MASS], k[_GRAVITY]
+    roll, pitch, yaw = euler_angles(qw, qx, qy, qz)
+    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    # The body z axis in the world frame, (S_theta C_psi C_phi + S_psi S_phi,
+    # S_theta S_psi C_phi - C_psi S_phi, C_theta C_phi): the third column of R(q), read
+    # from the quaternion rather than through six sines and cosines of the Euler angles.
+    b3x = 2.0 * (qx * qz + qw * qy)
+    b3y = 2.0 * (qy * qz - qw * qx)
+    b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+    kp, kd, kdd = _KP, _KD, _KDD
+    if k[_HOVER] != 0.0:
+        dz = k[kd + 2] * (rvz - vz) + k[kp + 2] * (rz - pz)
+        tilt_cos = 0.2 if 0.2 > b3z else b3z  # max(C_phi C_theta, 0.2)
+        thrust = (g + dz) * m / tilt_cos
+        roll_d = pitch_d = 0.0
+    else:
+        dx = k[kp] * (rx - px) + k[kd] * (rvx - vx) + k[kdd] * ax
+        dy = k[kp + 1] * (ry - py) + k[kd + 1] * (rvy - vy) + k[kdd + 1] * ay
+        dz = k[kp + 2] * (rz - pz) + k[kd + 2] * (rvz - vz) + k[kdd + 2] * az
+        dzg = dz + g
+        dzg_min = 0.1 * g
+        dzg = dzg_min if dzg_min > dzg else dzg  # max(dz + g, 0.1 g)
+        # Tilt limit: scale the horizontal demand into the cone.
+        horizontal = sqrt(dx * dx + dy * dy)
+        max_horizontal = dzg * k[_TAN_TILT_MAX]
+        if horizontal > max_horizontal:
+            dx, dy = dx * max_horizontal / horizontal, dy * max_horizontal / horizontal
+        thrust = m * (dx * b3x + dy * b3y + dzg * b3z)
+        # d turned into the vehicle's heading frame (its measured yaw, not psi_d): Z-Y-X
+        # roll and pitch tilt about that frame's axes, whatever the yaw setpoint is.
+        cy, sy = cos(yaw), sin(yaw)
+        norm = sqrt(dx * dx + dy * dy + dzg * dzg)
+        sin_roll_d = (dx * sy - dy * cy) / norm
+        sin_roll_d = sin_roll_d if sin_roll_d < 1.0 else 1.0  # max(-1, min(1, .)), NaN as the builtins
+        roll_d = asin(sin_roll_d if sin_roll_d > -1.0 else -1.0)
+        pitch_d = atan((dx * cy + dy * sy) / dzg)
+    akp, akd, inertia = _ATT_KP, _ATT_KD, _INERTIA
+    e_roll, e_pitch, e_yaw = wrap_pi(roll_d - roll), wrap_pi(pitch_d - pitch), wrap_pi(psi_d - yaw)
+    return (
+        0.0 if 0.0 > thrust else thrust,
+        (k[akd] * (0.0 - droll) + k[akp] * e_roll) * k[inertia],
+        (k[akd + 1] * (0.0 - dpitch) + k[akp + 1] * e_pitch) * k[inertia + 1],
+        (k[akd + 2] * (yaw_rate - dyaw) + k[akp + 2] * e_yaw) * k[inertia + 2],
+    )
