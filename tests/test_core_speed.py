@@ -172,7 +172,7 @@ def test_luukkonen_compiled_tick_equals_its_source_interpreted_to_the_bit(mode):
         args = (*(rnd.uniform(-3.0, 3.0) for _ in range(6)), *(c / n for c in q),
                 *(rnd.uniform(-8.0, 8.0) for _ in range(3)), *(rnd.uniform(-3.0, 3.0) for _ in range(6)),
                 *(rnd.uniform(-15.0, 15.0) for _ in range(3)), rnd.uniform(-4.0, 4.0), rnd.uniform(-2.0, 2.0))
-        compiled = luukkonen_wrench(*args, controller._constants)
+        compiled = tuple(map(float, luukkonen_wrench(*args, controller._constants)))
         assert repr(compiled) == repr(tuple(map(float, _interpreted(luukkonen_wrench)(*args, controller._constants))))
 
 
@@ -196,7 +196,7 @@ def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():
                 rnd.uniform(-4.0, 4.0), rnd.uniform(-2.0, 2.0))
         wrenches = []
         for controller in (block_sparse, full):
-            compiled = lqr_wrench(*args, controller._constants)
+            compiled = tuple(map(float, lqr_wrench(*args, controller._constants)))
             assert repr(compiled) == repr(tuple(map(float, _interpreted(lqr_wrench)(*args, controller._constants))))
             wrenches.append(compiled)
         # the 48 products of a block-sparse K: the 12, plus entries within 1e-9 of zero
