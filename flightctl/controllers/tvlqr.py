@@ -84,7 +84,7 @@ from flightctl.design import hover_linearization
 from flightctl.trajectories import Trajectory
 from flightctl.types import Reference, VehicleState, Wrench
 from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import wrap_pi
+from sim_bridge.rotation import quat_multiply, wrap_pi
 
 #: The seed's input weights (seed 001 ``R = diag(0.1, 1, 1, 1)``, as ``params/gains.yaml``).
 DEFAULT_R_DIAG = (0.1, 1.0, 1.0, 1.0)
@@ -753,10 +753,8 @@ class TVLQR:
         def turn(v):
             return None if v is None else (c * v[0] + s * v[1], c * v[1] - s * v[0], v[2])
 
-        w, x, y, z = state.attitude_q
         state_h = VehicleState(turn(state.position_m), turn(state.velocity_m_s),
-                               (ch * w + sh * z, ch * x + sh * y, ch * y - sh * x, ch * z - sh * w),
-                               state.body_rate_rad_s)
+                               quat_multiply((ch, 0.0, 0.0, -sh), state.attitude_q), state.body_rate_rad_s)
         acceleration = turn(reference.acceleration_m_s2)
         reference_h = Reference(turn(reference.position_m), turn(reference.velocity_m_s), acceleration,
                                 turn(reference.jerk_m_s3), turn(reference.snap_m_s4), 0.0,
