@@ -29,13 +29,11 @@ from math import asin, atan2, cos, sin, sqrt
 
 import numpy as np
 
-from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
-from flightctl.types import Reference, VehicleState, Wrench, fast_new
-from sim_bridge.airframe import Airframe
 from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
+from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
+from flightctl.types import ZERO3, Reference, VehicleState, Wrench, fast_new
+from sim_bridge.airframe import Airframe
 from sim_bridge.jit import kernel
-
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 class LQR:
@@ -80,8 +78,8 @@ class LQR:
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         ref_position, ref_velocity, acceleration, jerk, _, heading, yaw_rate, _ = reference
         (px, py, pz), (vx, vy, vz), (qw, qx, qy, qz), (p, q, r) = state
-        rx, ry, rz = _ZERO3 if ref_position is None else ref_position
-        rvx, rvy, rvz = _ZERO3 if ref_velocity is None else ref_velocity
+        rx, ry, rz = ZERO3 if ref_position is None else ref_position
+        rvx, rvy, rvz = ZERO3 if ref_velocity is None else ref_velocity
         ax, ay, az = acceleration
         jx, jy, jz = jerk
         thrust_n, tx, ty, tz = lqr_wrench(

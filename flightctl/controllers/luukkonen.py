@@ -40,12 +40,10 @@ from math import asin, atan, cos, sin, sqrt
 import numpy as np
 
 from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
-from flightctl.types import Reference, VehicleState, Wrench, fast_new
+from flightctl.types import ZERO3, Reference, VehicleState, Wrench, fast_new
 from sim_bridge.airframe import Airframe
 from sim_bridge.jit import kernel
 from sim_bridge.rotation import Vec3
-
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -98,7 +96,7 @@ class LuukkonenPD:
         ref_position, ref_velocity, acceleration, _, _, psi_d, yaw_rate, _ = reference
         (px, py, pz), (vx, vy, vz), (qw, qx, qy, qz), (p, q, r) = state
         rx, ry, rz = (px, py, pz) if ref_position is None else ref_position
-        rvx, rvy, rvz = _ZERO3 if ref_velocity is None else ref_velocity
+        rvx, rvy, rvz = ZERO3 if ref_velocity is None else ref_velocity
         ax, ay, az = acceleration
         thrust_n, tx, ty, tz = luukkonen_wrench(
             px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz, rvx, rvy, rvz, ax, ay, az, psi_d, yaw_rate,
