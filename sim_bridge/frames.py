@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 
+from sim_bridge.jit import kernel
 from sim_bridge.rotation import Quat, Vec3, quat_multiply, wrap_pi
 
 _S = math.sqrt(0.5)
@@ -49,10 +50,13 @@ def attitude_enu_from_ned(q_ned_frd: Quat) -> Quat:
     return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
 
 
+@kernel("UniTuple(float64, 4)(float64, float64, float64, float64)")
 def swap_attitude(w: float, x: float, y: float, z: float) -> Quat:
     """:func:`attitude_ned_from_enu` (and ``_enu_from_ned``, the same map) written out for the
     per-step fast paths: ``q_ENU_NED q q_FLU_FRD`` is a fixed signed permutation of the
-    components, times 1/sqrt(2); the same result to the bit (tests/test_frames.py)."""
+    components, times 1/sqrt(2); the same result to the bit (tests/test_frames.py). Compiled,
+    since the simulator's compiled sensor step calls it (a call from Python costs about the
+    same as the interpreted body)."""
     a = _S
     qw, qx, qy, qz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
     return (qw, qx, qy, qz) if qw >= 0.0 else (-qw, -qx, -qy, -qz)

@@ -23,7 +23,7 @@ import numpy as np
 
 from sim_bridge.airframe import Airframe
 from sim_bridge.jit import kernel
-from sim_bridge.rotation import IDENTITY_Q, Quat, Vec3, quat_to_matrix
+from sim_bridge.rotation import IDENTITY_Q, Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
@@ -84,6 +84,7 @@ _STEP_SIZE = 22
 _KF, _INV_M, _G, _GYRO_X, _GYRO_Y, _GYRO_Z, _DRAG, _DRAG_PER_MASS = 0, 1, 2, 3, 4, 5, 6, 7
 _ALPHA_X, _ALPHA_Y, _ALPHA_Z = 8, 12, 16  # allocation rows over the inertia, four rotors each
 _H, _DECAY_HALF, _DECAY_FULL, _W_MAX = 20, 21, 22, 23
+_MASS, _DRAG_C = 24, 25  # specific_force's (kg, N s/m)
 
 _F = "float64"
 
@@ -207,6 +208,72 @@ def rk4_step(x, c1, c2, c3, c4, k, air):
     x[17], x[18], x[19], x[20], x[21] = ae, xe, ye, ze, thrust_end_n
     return True
 
+@kernel(f"UniTuple({_F}, 3)(float64[::1], boolean, {_F}, {_F}, {_F}, float64[::1])")
+def specific_force(x, on_ground, wind_x, wind_y, wind_z, k):
+    """What an ideal accelerometer reads at the state ``x`` (the layout above; its collective
+    thrust at ``x[21]``): the non-gravitational force per mass in the body frame (m/s^2), the
+    floor's push (exactly the weight) while resting on it, else thrust and drag against the
+    wind (m/s)."""
+    w, qx, qy, qz = x[6], x[7], x[8], x[9]
+    xx, yy, zz = qx * qx, qy * qy, qz * qz
+    xy, xz, yz = qx * qy, qx * qz, qy * qz
+    wx, wy, wz = w * qx, w * qy, w * qz
+    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)  # R(q) by rows, as quat_to_matrix
+    r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
+    r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+    if on_ground:  # the floor pushes up with exactly the weight
+        g = k[_G]
+        return r20 * g, r21 * g, r22 * g
+    m, c = k[_MASS], k[_DRAG_C]
+    dx, dy, dz = -c * (x[3] - wind_x) / m, -c * (x[4] - wind_y) / m, -c * (x[5] - wind_z) / m
+    # R^T d (world to body) plus thrust along body z
+    return (
+        r00 * dx + r10 * dy + r20 * dz,
+        r01 * dx + r11 * dy + r21 * dz,
+        r02 * dx + r12 * dy + r22 * dz + x[_THRUST_END] / m,
+    )
+
+
+# run_steps' exit codes (ExitStatus by index) and its floor-and-limits array (Quadrotor._bounds)
+_EXIT_CODES = (ExitStatus.RUNNING, ExitStatus.NONFINITE, ExitStatus.FLY_AWAY, ExitStatus.OVER_SPIN)
+_GROUND_Z, _HAS_GROUND, _WEIGHT, _FLY_AWAY_D2, _FLY_AWAY_V2, _OVER_SPIN2 = 0, 1, 2, 3, 4, 5
+
+
+@kernel("UniTuple(int64, 3)(float64[::1], float64, float64, float64, float64, float64[::1], float64[::1], int64,"
+        " float64[::1])")
+def run_steps(x, c1, c2, c3, c4, k, air, n, bounds):
+    """Up to ``n`` steps of :meth:`Quadrotor.step` under held commands, compiled: the RK4 step,
+    the floor and the safety limits, in place on ``x``. ``bounds`` holds the floor and the
+    squared limits (:meth:`Quadrotor._bounds`); ``air`` is used as it is (still air only).
+    Returns ``(steps taken, exit code, on the ground after the last completed step)``,
+    stopping at the first step that ends non-``RUNNING`` (counted; a non-finite step leaves
+    ``x`` as it was)."""
+    on_ground = 0
+    for i in range(n):
+        if not rk4_step(x, c1, c2, c3, c4, k, air):
+            return i + 1, 1, on_ground
+        on_ground = 0
+        if bounds[_HAS_GROUND] != 0.0 and x[2] <= bounds[_GROUND_Z]:  # Quadrotor._ground_contact
+            x[2] = bounds[_GROUND_Z]
+            if x[5] < 0.0:
+                x[5] = 0.0
+            qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+            lift_n = x[_THRUST_END] * (1.0 - 2.0 * (qx * qx + qy * qy))
+            if lift_n < bounds[_WEIGHT]:
+                yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                x[6], x[7], x[8], x[9] = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
+                x[3] = x[4] = x[5] = 0.0
+                x[10] = x[11] = x[12] = 0.0
+                on_ground = 1
+        if x[0] * x[0] + x[1] * x[1] + x[2] * x[2] > bounds[_FLY_AWAY_D2] or (
+            x[3] * x[3] + x[4] * x[4] + x[5] * x[5] > bounds[_FLY_AWAY_V2]
+        ):
+            return i + 1, 2, on_ground
+        if x[10] * x[10] + x[11] * x[11] + x[12] * x[12] > bounds[_OVER_SPIN2]:
+            return i + 1, 3, on_ground
+    return n, 0, on_ground
+
+
 @dataclass(frozen=True)
 class SafetyLimits:
     """Thresholds beyond which the simulation stops instead of continuing."""
@@ -239,14 +306,16 @@ class Quadrotor:
         self.airframe = airframe
         self._dt_s = float(dt_s)
         self.wind = wind or Wind()
-        self.ground_z_m = ground_z_m
+        self._ground_z_m = ground_z_m
+        self._bounds = np.zeros(6)  # run_steps' floor and squared limits (kept by the limits setter)
         self.limits = limits
         alloc = airframe.allocation_matrix()
         self._alloc = tuple(tuple(float(v) for v in row) for row in alloc)
         decay_half = math.exp(-0.5 * dt_s / airframe.motor_time_constant_s)
         decay_full = math.exp(-dt_s / airframe.motor_time_constant_s)
         # rk4_step's constants, in its order (_KF ... _W_MAX)
-        self._k = np.array((*self._airframe_constants(), dt_s, decay_half, decay_full, airframe.max_rotor_speed_rad_s))
+        self._k = np.array((*self._airframe_constants(), dt_s, decay_half, decay_full, airframe.max_rotor_speed_rad_s,
+                            airframe.mass_kg, airframe.drag_coefficient_n_s_m))
         self._air = np.zeros(9)  # the wind at t, t + h/2, t + h (zero in still air)
         self._air_moves = airframe.drag_coefficient_n_s_m != 0.0 and self.wind != Wind()
         self._x = np.zeros(_STEP_SIZE)
@@ -261,6 +330,11 @@ class Quadrotor:
         return self._dt_s
 
     @property
+    def ground_z_m(self) -> float | None:
+        """The floor's height (m, world z up), or None for no floor; set at construction."""
+        return self._ground_z_m
+
+    @property
     def limits(self) -> SafetyLimits:
         """The thresholds :meth:`step` stops at (assignable; their squares are kept for the check)."""
         return self._limits
@@ -272,6 +346,9 @@ class Quadrotor:
         self._fly_away_distance2 = limits.fly_away_distance_m**2
         self._fly_away_speed2 = limits.fly_away_speed_m_s**2
         self._over_spin2 = limits.over_spin_rad_s**2
+        floor = self._ground_z_m
+        self._bounds[:] = (0.0 if floor is None else floor, floor is not None, self.airframe.weight_n,
+                           self._fly_away_distance2, self._fly_away_speed2, self._over_spin2)
 
     # -- state -----------------------------------------------------------------------------
 
@@ -294,6 +371,7 @@ class Quadrotor:
         self.status = ExitStatus.RUNNING
         self._thrust_n = self.airframe.thrust_coefficient_n_s2 * sum(x * x for x in w)
         self._x[:_STATE_SIZE] = self._s
+        self._x[_THRUST_END] = self._thrust_n
         # What the rotors produce at the start of the next step; step() keeps it from its end.
         self._x[_START_WRENCH] = rotor_wrench(*self._s[13:17], self._k)[1:]
         lift_n = self._thrust_n * (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
@@ -322,27 +400,21 @@ class Quadrotor:
         return tuple(self._x[_START_WRENCH].tolist())
 
     @property
+    def step_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled step's state array (17 states, start wrench, end thrust; updated in
+        place) and constants, for compiled models that read the state (sim_bridge.sensors)."""
+        return self._x, self._k
+
+    @property
     def on_ground(self) -> bool:
         """True while the vehicle rests on the floor (ground contact active)."""
         return self._on_ground
 
     def specific_force_body_m_s2(self) -> Vec3:
-        """What an ideal accelerometer reads: non-gravitational force per mass, body frame."""
-        s = self._s
-        r = quat_to_matrix((s[6], s[7], s[8], s[9]))
-        if self._on_ground:  # the floor pushes up with exactly the weight
-            g = self.airframe.gravity_m_s2
-            return (r[2][0] * g, r[2][1] * g, r[2][2] * g)
-        m = self.airframe.mass_kg
-        c = self.airframe.drag_coefficient_n_s_m
+        """What an ideal accelerometer reads: non-gravitational force per mass, body frame
+        (:func:`specific_force` at the current state and wind)."""
         wx, wy, wz = self.wind.velocity_m_s(self.t_s)
-        dx, dy, dz = -c * (s[3] - wx) / m, -c * (s[4] - wy) / m, -c * (s[5] - wz) / m
-        # R^T d (world to body) plus thrust along body z
-        return (
-            r[0][0] * dx + r[1][0] * dy + r[2][0] * dz,
-            r[0][1] * dx + r[1][1] * dy + r[2][1] * dz,
-            r[0][2] * dx + r[1][2] * dy + r[2][2] * dz + self._thrust_n / m,
-        )
+        return specific_force(self._x, self._on_ground, wx, wy, wz, self._k)
 
     # -- dynamics --------------------------------------------------------------------------
 
@@ -412,6 +484,34 @@ class Quadrotor:
         elif s[10] * s[10] + s[11] * s[11] + s[12] * s[12] > self._over_spin2:
             self.status = ExitStatus.OVER_SPIN
         return self.status
+
+    def step_many(self, rotor_speed_cmd_rad_s: tuple[float, float, float, float] | list[float],
+                  n: int) -> tuple[ExitStatus, int]:
+        """Up to ``n`` steps of :meth:`step` holding the commands, stopping at the first that
+        ends non-``RUNNING``: ``(status, steps taken)``, the stopping step counted. The same
+        states and statuses as ``n`` calls of :meth:`step`, to the bit (tests/test_plant.py);
+        compiled in one call (:func:`run_steps`) unless the air moves (drag against a wind,
+        which is evaluated per stage in Python)."""
+        if self.status is not _RUNNING or self._air_moves:
+            for i in range(n):
+                if self.step(rotor_speed_cmd_rad_s) is not _RUNNING:
+                    return self.status, i + 1
+            return self.status, n
+        c1, c2, c3, c4 = rotor_speed_cmd_rad_s
+        x = self._x
+        taken, code, on_ground = run_steps(x, c1, c2, c3, c4, self._k, self._air, n, self._bounds)
+        completed = taken - 1 if code == 1 else taken
+        if completed:
+            self._steps += completed
+            self.t_s = self._t0_s + self._steps * self.dt_s
+            s = x.tolist()
+            self._thrust_n = s[_THRUST_END]
+            del s[_STATE_SIZE:]
+            self._s = s
+            self._on_ground = on_ground == 1
+        if code:
+            self.status = _EXIT_CODES[code]
+        return self.status, taken
 
     def _ground_contact(self, s: list[float]) -> None:
         """Inelastic floor: no sinking; while thrust cannot lift, the vehicle rests.

@@ -19,9 +19,14 @@ import random
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import numpy as np
+
+from sim_bridge import wire
 from sim_bridge.frames import attitude_ned_from_enu, body_vector, swap_attitude, world_vector
-from sim_bridge.plant import PlantState
+from sim_bridge.jit import kernel
+from sim_bridge.plant import PlantState, Quadrotor, Wind, specific_force
 from sim_bridge.rotation import Quat, Vec3, quat_conjugate, rotate
+from sim_bridge.wire import pack_frame
 
 #: Earth magnetic field in NED (gauss): 0.21 G north, 0.42 G down (about Zurich, PX4's SITL home).
 EARTH_FIELD_NED_GAUSS: Vec3 = (0.21, 0.0, 0.42)
@@ -83,6 +88,17 @@ class SensorNoise:
 
     def accel(self, v: Vec3) -> Vec3:
         return self._perturb(v, self.accel_std_m_s2)
+
+    def draw_into(self, out: np.ndarray, gyro_at: int, accel_at: int) -> None:
+        """This step's draws, in :meth:`gyro` then :meth:`accel`'s order, into ``out`` at the
+        two offsets (three each; none for a zero std)."""
+        gauss = self._rng.gauss
+        std = self.gyro_std_rad_s
+        if std != 0.0:
+            out[gyro_at], out[gyro_at + 1], out[gyro_at + 2] = gauss(0.0, std), gauss(0.0, std), gauss(0.0, std)
+        std = self.accel_std_m_s2
+        if std != 0.0:
+            out[accel_at], out[accel_at + 1], out[accel_at + 2] = gauss(0.0, std), gauss(0.0, std), gauss(0.0, std)
 
     def _perturb(self, v: Vec3, std: float) -> Vec3:
         if std == 0.0:
@@ -196,51 +212,109 @@ def odometry_fields(state: PlantState) -> OdometryFields:
     )
 
 
-def sensor_step_fields(
-    state: PlantState,
-    specific_force_flu_m_s2: Vec3,
-    home_alt_m: float = Home.alt_m,
-    noise: SensorNoise | None = None,
-) -> tuple[tuple, tuple]:
-    """``(hil_sensor_fields(...), odometry_fields(state))`` as plain tuples, in one pass.
+# sensor_frames' constants (Simulator's array of them), by index: the home altitude (m), whether
+# each noise is on, the wind at the step's time (ENU, m/s), then this step's noise draws
+_HOME_ALT_M, _GYRO_NOISE_ON, _ACCEL_NOISE_ON, _WIND = 0, 1, 2, 3
+_GYRO_DRAWS, _ACCEL_DRAWS, SENSOR_CONSTANTS_SIZE = 6, 9, 12
+#: Where each message's values start in sensor_frames' value array (declared order, flattened:
+#: what the codec packs): HIL_SENSOR's 16, then ODOMETRY's 61.
+HIL_SENSOR_VALUES, ODOMETRY_VALUES = 0, wire.HIL_SENSOR.declared_size
+SENSOR_VALUES_SIZE = wire.HIL_SENSOR.declared_size + wire.ODOMETRY.declared_size
 
-    Every lockstep exchange builds both, so the compositions above are written out here:
-    the frame changes of :mod:`sim_bridge.frames` as the fixed signs and permutations they
+
+class SensorStep:
+    """Each sensor step's HIL_SENSOR and ODOMETRY frames of one plant, compiled
+    (:func:`sensor_frames`): the arrays it fills, and the draws and wind it reads from Python."""
+
+    def __init__(self, plant: Quadrotor, home_alt_m: float = Home.alt_m, noise: SensorNoise | None = None) -> None:
+        self.plant = plant
+        self.noise = noise if noise is not None and (noise.gyro_std_rad_s or noise.accel_std_m_s2) else None
+        self._x, self._k = plant.step_arrays
+        self._still_air = plant.wind == Wind()
+        c = self.constants = np.zeros(SENSOR_CONSTANTS_SIZE)
+        c[_HOME_ALT_M] = home_alt_m
+        c[_GYRO_NOISE_ON] = noise is not None and noise.gyro_std_rad_s != 0.0
+        c[_ACCEL_NOISE_ON] = noise is not None and noise.accel_std_m_s2 != 0.0
+        v = self.values = np.zeros(SENSOR_VALUES_SIZE)  # the fields that never change, filled in once
+        v[HIL_SENSOR_VALUES + 14] = FIELDS_UPDATED
+        o = ODOMETRY_VALUES
+        v[o + 1], v[o + 2] = MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD
+        v[o + 16:o + 37] = UNKNOWN_COVARIANCE
+        v[o + 37:o + 58] = UNKNOWN_COVARIANCE
+        v[o + 59], v[o + 60] = MAV_ESTIMATOR_TYPE_MOCAP, ODOMETRY_QUALITY
+        self._out = np.zeros(2 * (wire.HEADER_LEN + wire.CRC_LEN) + wire.HIL_SENSOR.payload_len
+                             + wire.ODOMETRY.payload_len, dtype=np.uint8)
+
+    def frames(self, time_usec: int, seq: int, sysid: int, compid: int) -> bytes:
+        """The two frames at the plant's current state, sequence numbers ``seq`` and ``seq + 1``."""
+        c = self.constants
+        if self.noise is not None:
+            self.noise.draw_into(c, _GYRO_DRAWS, _ACCEL_DRAWS)
+        if not self._still_air:
+            plant = self.plant
+            c[_WIND], c[_WIND + 1], c[_WIND + 2] = plant.wind.velocity_m_s(plant.t_s)
+        n = sensor_frames(self._x, self.plant.on_ground, self._k, c, self.values, time_usec, _SENSOR_LAYOUT,
+                          _ODOMETRY_LAYOUT, seq, sysid, compid, self._out)
+        return self._out[:n].tobytes()
+
+
+_SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout
+
+
+@kernel("void(float64[::1], boolean, float64[::1], float64[::1], float64[::1], int64)")
+def sensor_step_values(x, on_ground, k, c, values, time_usec):
+    """HIL_SENSOR's and ODOMETRY's changing fields at the plant step state ``x`` (its
+    :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values`` (from
+    :func:`sensor_values`; ``c`` its constants): what :func:`hil_sensor_fields` and
+    :func:`odometry_fields` give, to the bit (tests/test_wire.py), written out.
+
+    The frame changes of :mod:`sim_bridge.frames` are the fixed signs and permutations they
     are (``q_NED_FRD = q_ENU_NED q_ENU_FLU q_FLU_FRD`` is a constant linear map of the four
-    components), the rotations as the rows of ``R(q)``. Measured 3.5 us for the two against
-    the compositions' 10-12 us here, with the same results to the bit (tests/test_wire.py).
+    components, :func:`~sim_bridge.frames.swap_attitude`), the rotations the rows of ``R(q)``.
     """
-    (px, py, pz), (vx, vy, vz), (w, x, y, z), (p, q, r), _ = state
-    fx, fy, fz = specific_force_flu_m_s2
-    acc, gyro = (fx, -fy, -fz), (p, -q, -r)  # FLU -> FRD
-    if noise is not None:
-        gyro = noise.gyro(gyro)
-        acc = noise.accel(acc)
-    nw, nx, ny, nz = swap_attitude(w, x, y, z)
+    px, py, pz, vx, vy, vz = x[0], x[1], x[2], x[3], x[4], x[5]
+    w, qx, qy, qz, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
+    fx, fy, fz = specific_force(x, on_ground, c[_WIND], c[_WIND + 1], c[_WIND + 2], k)
+    ax, ay, az, gx, gy, gz = fx, -fy, -fz, p, -q, -r  # FLU -> FRD
+    if c[_GYRO_NOISE_ON] != 0.0:
+        gx, gy, gz = gx + c[_GYRO_DRAWS], gy + c[_GYRO_DRAWS + 1], gz + c[_GYRO_DRAWS + 2]
+    if c[_ACCEL_NOISE_ON] != 0.0:
+        ax, ay, az = ax + c[_ACCEL_DRAWS], ay + c[_ACCEL_DRAWS + 1], az + c[_ACCEL_DRAWS + 2]
+    nw, nx, ny, nz = swap_attitude(w, qx, qy, qz)
     # magnetometer: R(q_ned)^T m_ned, m_ned = (mn, 0, md)
-    mn, _, md = EARTH_FIELD_NED_GAUSS
-    mag = (
-        (1.0 - 2.0 * (ny * ny + nz * nz)) * mn + 2.0 * (nx * nz - nw * ny) * md,
-        2.0 * (nx * ny - nw * nz) * mn + 2.0 * (ny * nz + nw * nx) * md,
-        2.0 * (nx * nz + nw * ny) * mn + (1.0 - 2.0 * (nx * nx + ny * ny)) * md,
-    )
-    altitude = home_alt_m + pz
-    sensor = (
-        acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
-        ISA_P0_HPA * (1.0 - ISA_K * altitude) ** ISA_EXPONENT, 0.0, altitude, ISA_T0_C - ISA_LAPSE_K_PER_M * altitude,
-        FIELDS_UPDATED, 0,
-    )
+    mn, md = EARTH_FIELD_NED_GAUSS[0], EARTH_FIELD_NED_GAUSS[2]
+    altitude = c[_HOME_ALT_M] + pz
+    s = HIL_SENSOR_VALUES
+    values[s] = time_usec
+    values[s + 1], values[s + 2], values[s + 3], values[s + 4], values[s + 5], values[s + 6] = ax, ay, az, gx, gy, gz
+    values[s + 7] = (1.0 - 2.0 * (ny * ny + nz * nz)) * mn + 2.0 * (nx * nz - nw * ny) * md
+    values[s + 8] = 2.0 * (nx * ny - nw * nz) * mn + 2.0 * (ny * nz + nw * nx) * md
+    values[s + 9] = 2.0 * (nx * nz + nw * ny) * mn + (1.0 - 2.0 * (nx * nx + ny * ny)) * md
+    values[s + 10] = ISA_P0_HPA * (1.0 - ISA_K * altitude) ** ISA_EXPONENT
+    values[s + 12] = altitude
+    values[s + 13] = ISA_T0_C - ISA_LAPSE_K_PER_M * altitude
     # velocity in the body: R(q_enu)^T v_enu (FLU), then FRD
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    bx = (1.0 - 2.0 * (yy + zz)) * vx + 2.0 * (xy + wz) * vy + 2.0 * (xz - wy) * vz
-    by = 2.0 * (xy - wz) * vx + (1.0 - 2.0 * (xx + zz)) * vy + 2.0 * (yz + wx) * vz
-    bz = 2.0 * (xz + wy) * vx + 2.0 * (yz - wx) * vy + (1.0 - 2.0 * (xx + yy)) * vz
-    odometry = (
-        MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD, py, px, -pz, [nw, nx, ny, nz], bx, -by, -bz,
-        p, -q, -r, UNKNOWN_COVARIANCE, UNKNOWN_COVARIANCE, 0, MAV_ESTIMATOR_TYPE_MOCAP, ODOMETRY_QUALITY,
-    )
-    return sensor, odometry
+    xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
+    wx, wy, wz = w * qx, w * qy, w * qz
+    o = ODOMETRY_VALUES
+    values[o] = time_usec
+    values[o + 3], values[o + 4], values[o + 5] = py, px, -pz
+    values[o + 6], values[o + 7], values[o + 8], values[o + 9] = nw, nx, ny, nz
+    values[o + 10] = (1.0 - 2.0 * (yy + zz)) * vx + 2.0 * (xy + wz) * vy + 2.0 * (xz - wy) * vz
+    values[o + 11] = -(2.0 * (xy - wz) * vx + (1.0 - 2.0 * (xx + zz)) * vy + 2.0 * (yz + wx) * vz)
+    values[o + 12] = -(2.0 * (xz + wy) * vx + 2.0 * (yz - wx) * vy + (1.0 - 2.0 * (xx + yy)) * vz)
+    values[o + 13], values[o + 14], values[o + 15] = p, -q, -r
+
+
+@kernel("int64(float64[::1], boolean, float64[::1], float64[::1], float64[::1], int64, int64[:, ::1],"
+        " int64[:, ::1], int64, int64, int64, uint8[::1])")
+def sensor_frames(x, on_ground, k, c, values, time_usec, sensor_layout, odometry_layout, seq, sysid, compid, out):
+    """One sensor step's HIL_SENSOR and ODOMETRY frames (sequence numbers ``seq``, ``seq + 1``)
+    into ``out``: :func:`sensor_step_values`, then :func:`~sim_bridge.wire.pack_frame` for
+    each; returns their length in bytes."""
+    sensor_step_values(x, on_ground, k, c, values, time_usec)
+    end = pack_frame(values, HIL_SENSOR_VALUES, sensor_layout, seq, sysid, compid, out, 0)
+    return pack_frame(values, ODOMETRY_VALUES, odometry_layout, seq + 1, sysid, compid, out, end)
 
 
 def geodetic_from_ned(home: Home, north_m: float, east_m: float, down_m: float) -> tuple[int, int, int]:

@@ -64,16 +64,16 @@ from dataclasses import dataclass  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sim_bridge import eventloop, wire  # noqa: E402
-from sim_bridge.argtypes import finite_float, non_negative_float, port, positive_float, positive_int
 from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, Airframe, load_airframe  # noqa: E402
+from sim_bridge.argtypes import finite_float, non_negative_float, port, positive_float, positive_int
 from sim_bridge.paramfile import ParamError  # noqa: E402
 from sim_bridge.plant import ExitStatus, Quadrotor, SafetyLimits, Wind  # noqa: E402
 from sim_bridge.rotation import Vec3, quat_from_euler  # noqa: E402
 from sim_bridge.sensors import (  # noqa: E402
     Home,
     SensorNoise,
+    SensorStep,
     hil_state_quaternion_fields,
-    sensor_step_fields,
 )
 
 SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
@@ -142,6 +142,7 @@ class Simulator:
         self.plant = Quadrotor(cfg.airframe, dt_s=1.0 / cfg.physics_rate_hz, wind=cfg.wind, ground_z_m=GROUND_Z_M)
         self.mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)  # encoding only
         self.noise = SensorNoise(cfg.gyro_noise_rad_s, cfg.accel_noise_m_s2, cfg.seed)
+        self.sensors = SensorStep(self.plant, cfg.home.alt_m, self.noise)
         self.state_divider = cfg.state_divider
         self.sensor_divider = cfg.sensor_divider
         self.w_max = cfg.airframe.max_rotor_speed_rad_s
@@ -188,17 +189,25 @@ class Simulator:
         status = self.plant.step(self.commands)
         self.step_index += 1
         if status is not ExitStatus.RUNNING:
-            self.plant_exits += 1
-            x, y, _ = self.cfg.initial_position_m
-            self._log(f"sim_bridge: plant stopped at t = {self.step_index / self.rate_hz:.3f} s: {status.value}; "
-                      f"vehicle reset to ({x:g}, {y:g}) on the floor, rotors stopped")
-            self._place((x, y, GROUND_Z_M))
+            self._plant_stopped(status)
+
+    def _plant_stopped(self, status: ExitStatus) -> None:
+        self.plant_exits += 1
+        x, y, _ = self.cfg.initial_position_m
+        self._log(f"sim_bridge: plant stopped at t = {self.step_index / self.rate_hz:.3f} s: {status.value}; "
+                  f"vehicle reset to ({x:g}, {y:g}) on the floor, rotors stopped")
+        self._place((x, y, GROUND_Z_M))
 
     def advance_to_next_sensor_step(self) -> None:
-        """Physics steps with the current commands up to the next sensor step."""
-        self.advance()
-        while self.step_index % self.sensor_divider:
-            self.advance()
+        """Physics steps with the current commands up to the next sensor step: :meth:`advance`
+        repeated, in one compiled call while the plant runs (:meth:`Quadrotor.step_many`)."""
+        n = self.sensor_divider - self.step_index % self.sensor_divider
+        while n > 0:
+            status, taken = self.plant.step_many(self.commands, n)
+            self.step_index += taken
+            n -= taken
+            if status is not ExitStatus.RUNNING:
+                self._plant_stopped(status)
 
     @property
     def sensor_due(self) -> bool:
@@ -206,19 +215,15 @@ class Simulator:
 
     def step_bytes(self) -> bytes:
         """The current step's messages: HIL_SENSOR, ODOMETRY [, HIL_STATE_QUATERNION]."""
-        plant = self.plant
-        state = plant.state
-        force = plant.specific_force_body_m_s2()
         t = self.time_usec
         mav = self.mav  # its seq counts the frames of this link
         seq = mav.seq
-        sensor, odometry = sensor_step_fields(state, force, self.cfg.home.alt_m, self.noise)
-        out = wire.HIL_SENSOR.pack(seq, SYSTEM_ID, COMPONENT_ID, t, *sensor)
-        out += wire.ODOMETRY.pack(seq + 1, SYSTEM_ID, COMPONENT_ID, t, *odometry)
+        out = self.sensors.frames(t, seq, SYSTEM_ID, COMPONENT_ID)
         seq += 2
         if self.step_index % self.state_divider == 0:
+            plant = self.plant
             wind = plant.wind.velocity_m_s(plant.t_s)
-            fields = hil_state_quaternion_fields(state, force, self.cfg.home, wind)
+            fields = hil_state_quaternion_fields(plant.state, plant.specific_force_body_m_s2(), self.cfg.home, wind)
             out += wire.HIL_STATE_QUATERNION.pack(seq, SYSTEM_ID, COMPONENT_ID, t, *fields)
             seq += 1
         mav.seq = seq & 0xFF

@@ -17,12 +17,16 @@ payload truncation, at least one byte kept), as pymavlink writes them.
 from __future__ import annotations
 
 import os
+import re
 import struct
 from types import SimpleNamespace
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from sim_bridge.jit import kernel  # noqa: E402
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
@@ -64,6 +68,28 @@ class Codec:
         self._crc_tail = bytes([self.crc_extra])
         self._pack_payload = self._build_payload_packer()
         self._fill = self._build_filler()
+        self.layout = self._build_layout()
+        self.declared_size = sum(n or 1 for n in self._wire_arrays)
+
+    def _build_layout(self) -> np.ndarray:
+        """:func:`pack_frame`'s table: a header row (msgid, CRC extra, payload length), then one
+        row per scalar of the payload in wire order (arrays element by element): its index
+        among the declared values flattened (time_usec first, arrays expanded in place), its
+        ``struct`` type code and its byte offset. From pymavlink's tables, as the packer's."""
+        declared_start, start = [0] * len(self._wire_arrays), 0
+        wire_at_declared = self._wire_of_declared
+        for position in wire_at_declared:
+            declared_start[position] = start
+            start += self._wire_arrays[position] or 1
+        items = [(int(n or 1), code) for n, code in re.findall(r"(\d*)([a-zA-Z])", self._struct.format)]
+        rows, offset = [(self.msgid, self.crc_extra, self.payload_len)], 0
+        for position, (count, code) in enumerate(items):
+            size = struct.calcsize("<" + code)
+            for element in range(count):
+                rows.append((declared_start[position] + element, _TYPE_CODES[code], offset))
+                offset += size
+        assert offset == self.payload_len, self.name
+        return np.array(rows, dtype=np.int64)
 
     def _build_payload_packer(self):
         """``payload(*declared) -> bytes``: one ``struct.pack`` call with the declared
@@ -143,6 +169,65 @@ class Codec:
         by_name: dict = {}
         self._fill(by_name, values)
         return {name: by_name[name] for name in self._declared_names}
+
+
+def _crc_table() -> np.ndarray:
+    """MCRF4XX by bytes: the CRC register's update for each byte value (X.25's bitwise
+    accumulate, as pymavlink's ``x25crc``, run on 0..255 from a zero register)."""
+    table = np.zeros(256, dtype=np.int64)
+    for b in range(256):
+        t = b
+        t = (t ^ (t << 4)) & 0xFF
+        table[b] = ((t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+# pack_frame's type codes: struct's letters (MAVLink's field types; char arrays are not packed here)
+_TYPE_CODES = {"f": 0, "d": 1, "Q": 2, "q": 3, "I": 4, "i": 5, "H": 6, "h": 7, "B": 8, "b": 9}
+
+
+@kernel("int64(float64[::1], int64, int64[:, ::1], int64, int64, int64, uint8[::1], int64)")
+def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
+    """The MAVLink 2 frame of one message into ``out`` at ``pos``; returns the position after it.
+
+    ``values[start:]`` are the message's fields in declared order, flattened (what
+    :meth:`Codec.pack` takes after the ids, arrays expanded), integers as exact floats;
+    ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros are
+    truncated (one byte kept) and the CRC is MCRF4XX with the message's CRC extra: the bytes
+    :meth:`Codec.pack` writes (tests/test_wire.py)."""
+    msgid, crc_extra, payload_len = layout[0, 0], layout[0, 1], layout[0, 2]
+    body = pos + HEADER_LEN
+    for row in range(1, layout.shape[0]):
+        v, code, at = values[start + layout[row, 0]], layout[row, 1], body + layout[row, 2]
+        if code == 0:  # the value's bytes, little-endian, as an integer of the field's size
+            bits, size = np.int64(np.float32(v).view(np.uint32)), 4
+        elif code == 1:
+            bits, size = np.float64(v).view(np.int64), 8
+        elif code == 2 or code == 3:
+            bits, size = np.int64(v), 8  # a uint64 below 2^63 (the time fields): the same bytes
+        elif code == 4 or code == 5:
+            bits, size = np.int64(v), 4
+        elif code == 6 or code == 7:
+            bits, size = np.int64(v), 2
+        else:
+            bits, size = np.int64(v), 1
+        for i in range(size):
+            out[at + i] = (bits >> (8 * i)) & 0xFF
+    n = payload_len
+    while n > 1 and out[body + n - 1] == 0:  # MAVLink 2 truncation, one byte kept
+        n -= 1
+    out[pos], out[pos + 1], out[pos + 2], out[pos + 3] = MARKER_V2, n, 0, 0
+    out[pos + 4], out[pos + 5], out[pos + 6] = seq & 0xFF, sysid, compid
+    out[pos + 7], out[pos + 8], out[pos + 9] = msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16
+    crc = 0xFFFF
+    end = body + n
+    for i in range(pos + 1, end):  # the header after the marker and the payload, then the CRC extra
+        crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ out[i]) & 0xFF]
+    crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
+    out[end], out[end + 1] = crc & 0xFF, crc >> 8
+    return end + CRC_LEN
 
 
 class FastMessage(SimpleNamespace):

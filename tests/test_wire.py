@@ -99,26 +99,80 @@ def test_the_log_decodes_telemetry_frames_as_pymavlink_does():
         assert decoded_fields(mavlink.MAVLink(None), bytes(broken)) is None
 
 
-def test_the_written_out_sensor_step_is_the_composition_to_the_bit():
-    """sim_bridge.sensors.sensor_step_fields (what each lockstep exchange sends) against
-    hil_sensor_fields and odometry_fields (the frame changes of sim_bridge.frames composed):
-    random attitudes, including w < 0 and near-inverted ones, give the same values exactly."""
-    from sim_bridge.plant import PlantState
-    from sim_bridge.rotation import quat_normalize
-    from sim_bridge.sensors import SensorNoise, hil_sensor_fields, odometry_fields, sensor_step_fields
+def _flat(fields) -> list[float]:
+    out: list[float] = []
+    for v in fields:
+        out.extend(v if isinstance(v, (list, tuple)) else (v,))
+    return out
 
+
+def _same(a, b) -> bool:
+    """Equal (a zero equal to a zero of either sign, as swap_attitude's quaternion is to the
+    composed one, tests/test_frames.py), NaN matching NaN."""
+    return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("noise_std", [(0.0, 0.0), (0.01, 0.1), (0.0, 0.1)])
+def test_the_compiled_sensor_step_is_the_composition_to_the_bit(noise_std):
+    """sim_bridge.sensors.SensorStep (what each lockstep exchange sends, compiled) against
+    hil_sensor_fields and odometry_fields (the frame changes of sim_bridge.frames composed)
+    packed by the codecs: random attitudes (w < 0, near-inverted), resting on the floor or
+    not, still air and gusts with drag, noise off and on (the same draws in the same order)
+    give the same values exactly, and the frames are those values packed by the codecs."""
+    from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+    from sim_bridge.plant import Quadrotor, Wind
+    from sim_bridge.rotation import quat_normalize
+    from sim_bridge.sensors import (
+        FIELDS_UPDATED,
+        HIL_SENSOR_VALUES,
+        ODOMETRY_VALUES,
+        SensorNoise,
+        SensorStep,
+        hil_sensor_fields,
+        odometry_fields,
+    )
+
+    af = load_airframe(DEFAULT_AIRFRAME_PATH)
     rng = random.Random(7)
-    noise = SensorNoise(0.0, 0.0)
-    for _ in range(500):
-        q = quat_normalize(tuple(rng.uniform(-1.0, 1.0) for _ in range(4)))
-        state = PlantState(tuple(rng.uniform(-5, 5) for _ in range(3)), tuple(rng.uniform(-3, 3) for _ in range(3)),
-                           q, tuple(rng.uniform(-9, 9) for _ in range(3)), (0.0,) * 4)
-        force = tuple(rng.uniform(-20, 20) for _ in range(3))
-        sensor, odometry = sensor_step_fields(state, force, 488.0, noise)
-        assert sensor == tuple(hil_sensor_fields(state, force, 488.0, noise))
-        composed = tuple(odometry_fields(state))
-        assert odometry[:12] == composed[:12]  # the covariances are NaN-led: compared by identity below
-        assert odometry[12] is composed[12] and odometry[13] is composed[13] and odometry[14:] == composed[14:]
-    # with noise, the same draws in the same order
-    a, b = SensorNoise(0.01, 0.1, seed=3), SensorNoise(0.01, 0.1, seed=3)
-    assert sensor_step_fields(state, force, 488.0, a)[0] == tuple(hil_sensor_fields(state, force, 488.0, b))
+    gust = Wind(steady_m_s=(1.0, -0.5, 0.2), gust_peak_m_s=(2.0, 1.0, 0.0), gust_start_s=0.0, gust_duration_s=0.5)
+    for drag, wind in ((0.0, Wind()), (0.005, gust), (0.005, Wind())):
+        plant = Quadrotor(af.replace(drag_coefficient_n_s_m=drag), wind=wind, ground_z_m=0.0)
+        step = SensorStep(plant, 488.0, SensorNoise(*noise_std, seed=3))
+        reference_noise = SensorNoise(*noise_std, seed=3)
+        for i in range(300):
+            q = quat_normalize(tuple(rng.uniform(-1.0, 1.0) for _ in range(4)))
+            if i % 3 == 0:
+                q = (1.0, 0.0, 0.0, 0.0)
+            plant.reset((rng.uniform(-5, 5), rng.uniform(-5, 5), rng.choice([0.0, rng.uniform(0, 5)])),
+                        tuple(rng.uniform(-3, 3) for _ in range(3)), q, tuple(rng.uniform(-9, 9) for _ in range(3)),
+                        tuple(rng.uniform(0, af.max_rotor_speed_rad_s) for _ in range(4)), t_s=rng.uniform(0, 0.6))
+            if i % 2:
+                plant.step([rng.uniform(0, af.max_rotor_speed_rad_s) for _ in range(4)])
+            t_usec, seq = rng.randrange(2**40), rng.randrange(256)
+            data = step.frames(t_usec, seq, 1, 51)
+            state, force = plant.state, plant.specific_force_body_m_s2()
+            sensor = tuple(hil_sensor_fields(state, force, 488.0, reference_noise))
+            odometry = tuple(odometry_fields(state))
+            values = step.values.tolist()
+            assert _same(values[HIL_SENSOR_VALUES:ODOMETRY_VALUES], [t_usec, *_flat(sensor)])
+            assert _same(values[ODOMETRY_VALUES:], [t_usec, *_flat(odometry)])
+            o = values[ODOMETRY_VALUES:]
+            assert data == (
+                wire.HIL_SENSOR.pack(seq, 1, 51, t_usec, *values[1:14], FIELDS_UPDATED, 0)
+                + wire.ODOMETRY.pack(seq + 1, 1, 51, t_usec, *odometry[:2], *o[3:6], o[6:10], *o[10:16], o[16:37],
+                                     o[37:58], *odometry[-3:]))
+
+
+def test_the_compiled_frame_packer_writes_the_codecs_bytes():
+    """sim_bridge.wire.pack_frame (the compiled sensor step's packer) against Codec.pack for
+    every hot message: random values, signed and unsigned integers, trailing zeros."""
+    import numpy as np
+
+    rng = random.Random(8)
+    out = np.zeros(600, dtype=np.uint8)
+    for _ in range(100):
+        for name, codec, args in _cases(rng):
+            values = np.array([0.0, 0.0, *map(float, _flat(args))])
+            seq, at = rng.randrange(256), rng.randrange(20)
+            end = wire.pack_frame(values, 2, codec.layout, seq, 1, 51, out, at)
+            assert bytes(out[at:end]) == codec.pack(seq, 1, 51, *args), name
