@@ -252,6 +252,11 @@ class FrameReader:
         self._in_sync = True  # a TCP stream starts at a frame boundary
         self.bad = 0  # rejected frames and runs of garbage bytes
 
+    @property
+    def idle(self) -> bool:
+        """In sync, with no partial frame held: the next bytes start a frame."""
+        return self._in_sync and not self._buf
+
     def feed(self, data: bytes) -> list:
         buf = self._buf
         buf += data

@@ -230,6 +230,38 @@ def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
     return end + CRC_LEN
 
 
+@kernel("int64(uint8[::1], int64, boolean[::1], int64, int64, int64)")
+def lone_frame(buf, n, skip, msgid, crc_extra, payload_len):
+    """Where the one frame of ``msgid`` starts in ``buf[:n]``, when ``buf[:n]`` is exactly
+    whole unsigned MAVLink 2 frames: that one CRC-valid and no longer than ``payload_len``,
+    the others of ids marked in ``skip`` (taken by their length, as
+    :class:`~sim_bridge.server.FrameReader` skips them while in sync). Otherwise -1, and the
+    caller parses the bytes the general way: this is the fast path for a simulator's step."""
+    i, found = 0, -1
+    while i < n:
+        if n - i < HEADER_LEN + CRC_LEN or buf[i] != MARKER_V2 or buf[i + 2] != 0:
+            return -1
+        body_len = np.int64(buf[i + 1])
+        end = i + HEADER_LEN + body_len
+        if end + CRC_LEN > n:
+            return -1
+        mid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+        if mid == msgid:
+            if found >= 0 or body_len > payload_len:
+                return -1
+            crc = 0xFFFF
+            for j in range(i + 1, end):
+                crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ buf[j]) & 0xFF]
+            crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
+            if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+                return -1
+            found = i
+        elif mid >= skip.size or not skip[mid]:
+            return -1
+        i = end + CRC_LEN
+    return found
+
+
 class FastMessage(SimpleNamespace):
     """A decoded hot message: its fields as attributes and the part of pymavlink's message
     interface the links use (``get_msgId``, ``get_type``, ``get_srcSystem``, ...)."""

@@ -91,21 +91,110 @@ def test_attitude_target_decoding():
             edge.attitude_target_from_message(**args)
 
 
-def test_the_written_out_odometry_state_is_the_composition_to_the_bit():
-    """edge.state_from_odometry_fast (the daemon's every sensor step) against
+def _odometry_state(x, y, z, q, v_frd, rates_frd):
+    """edge.odometry_state (compiled) as a VehicleState, ValueError where it refuses."""
+    import numpy as np
+
+    out = np.zeros(14)
+    if not edge.odometry_state(x, y, z, *q, *v_frd, *rates_frd, out):
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return edge.vehicle_state(out)
+
+
+def test_the_compiled_odometry_state_is_the_composition_to_the_bit():
+    """edge.odometry_state (the daemon's every sensor step, compiled) against
     state_from_odometry (the frame changes of sim_bridge.frames composed), on random
     un-normalised quaternions of both signs; a zero or NaN quaternion is refused alike."""
     import random
 
-    from flightctl.service.edge import state_from_odometry, state_from_odometry_fast
+    from flightctl.service.edge import state_from_odometry
 
     rng = random.Random(3)
     for _ in range(2000):
         q = [rng.uniform(-1.0, 1.0) for _ in range(4)]
         args = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-5, 5), q,
                 tuple(rng.uniform(-3, 3) for _ in range(3)), tuple(rng.uniform(-9, 9) for _ in range(3)))
-        assert state_from_odometry_fast(*args) == state_from_odometry(*args)
+        assert _odometry_state(*args) == state_from_odometry(*args)
     for bad in ([0.0] * 4, [math.nan, 0.0, 0.0, 1.0]):
-        for f in (state_from_odometry, state_from_odometry_fast):
+        for f in (state_from_odometry, _odometry_state):
             with pytest.raises(ValueError, match="quaternion"):
                 f(0.0, 0.0, 0.0, bad, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def _sim_step_bytes(seq: int, rng, q=None, state_due: bool = False) -> bytes:
+    """A simulator step as sim_bridge sends it: HIL_SENSOR, ODOMETRY [, HIL_STATE_QUATERNION]."""
+    from sim_bridge import wire
+
+    t = rng.randrange(2**40)
+    f = lambda: rng.uniform(-5.0, 5.0)  # noqa: E731
+    q = q if q is not None else [rng.uniform(-1.0, 1.0) for _ in range(4)]
+    out = wire.HIL_SENSOR.pack(seq, 1, 51, t, *[f() for _ in range(13)], 0x1BFF, 0)
+    out += wire.ODOMETRY.pack((seq + 1) & 0xFF, 1, 51, t, 1, 12, f(), f(), f(), q, f(), f(), f(), f(), f(), f(),
+                              [math.nan] + [0.0] * 20, [math.nan] + [0.0] * 20, 0, 6, 100)
+    if state_due:
+        out += wire.HIL_STATE_QUATERNION.pack((seq + 2) & 0xFF, 1, 51, t, q, f(), f(), f(), 1, 2, 3, 4, 5, 6, 7, 8,
+                                              9, 10, 11)
+    return out
+
+
+def _parsed_state(data: bytes):
+    """What the daemon's general path makes of the bytes: FrameReader, then odometry_state."""
+    from flightctl.service.daemon import SIM_IGNORED_IDS
+    from sim_bridge.server import FrameReader
+
+    states = []
+    for msg in FrameReader(skip_ids=SIM_IGNORED_IDS).feed(data):
+        if msg.get_msgId() == 331:
+            states.append((msg.time_usec, _odometry_state(msg.x, msg.y, msg.z, msg.q, (msg.vx, msg.vy, msg.vz),
+                                                          (msg.rollspeed, msg.pitchspeed, msg.yawspeed))))
+    return states
+
+
+def _fast_state(data: bytes):
+    import numpy as np
+
+    buf, out = np.zeros(4096, dtype=np.uint8), np.zeros(14)
+    buf[:len(data)] = np.frombuffer(data, dtype=np.uint8)
+    found = edge.sim_step_state(buf, len(data), edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out)
+    return found, ((int(out[0]), edge.vehicle_state(out)) if found == 1 else None)
+
+
+def test_a_simulator_step_takes_the_compiled_path_to_the_parsers_state():
+    """edge.sim_step_state (the daemon's lockstep step, one compiled call) gives the state the
+    general path (FrameReader + odometry_state) gives, to the bit, for the simulator's steps
+    with and without ground truth; a zero quaternion is refused (-1) as the parser's path
+    refuses it."""
+    import random
+
+    rng = random.Random(4)
+    for i in range(300):
+        data = _sim_step_bytes(rng.randrange(256), rng, state_due=i % 3 == 0)
+        found, state = _fast_state(data)
+        assert found == 1 and [state] == _parsed_state(data)
+    found, _ = _fast_state(_sim_step_bytes(0, rng, q=[0.0] * 4))
+    assert found == -1
+
+
+def test_anything_but_one_clean_step_goes_to_the_general_parser():
+    """Bytes the compiled path does not take whole (0: the daemon parses them the general way):
+    a broken CRC, a cut-off frame, garbage, two steps at once, a frame the daemon reads
+    (HEARTBEAT), a signed frame, no ODOMETRY at all."""
+    import random
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    rng = random.Random(5)
+    step = _sim_step_bytes(7, rng)
+    broken = bytearray(step)
+    broken[len(wire_hil_sensor_frame(step)) + 20] ^= 0x40  # inside the ODOMETRY payload
+    heartbeat = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mavlink.MAVLink(None, 1, 51))
+    signed = bytearray(step)
+    signed[2] = 1  # incompat flags: signed
+    for data in (bytes(broken), step[:-1], b"\x00" + step, step + _sim_step_bytes(9, rng), heartbeat + step,
+                 bytes(signed), step[:len(wire_hil_sensor_frame(step))]):
+        assert _fast_state(data)[0] == 0
+
+
+def wire_hil_sensor_frame(step: bytes) -> bytes:
+    """The first frame (HIL_SENSOR) of a step's bytes."""
+    return step[:12 + step[1]]

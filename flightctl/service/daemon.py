@@ -23,11 +23,12 @@ from dataclasses import dataclass, field
 os.environ.setdefault("MAVLINK20", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightctl.flight import Setup, build_pipeline  # noqa: E402
-from flightctl.log.records import Tick  # noqa: E402
 from flightctl.log.process import FlightLog  # noqa: E402
+from flightctl.log.records import Tick  # noqa: E402
 from flightctl.log.writer import log_file_name  # noqa: E402
 from flightctl.service import edge, ftp  # noqa: E402
 from flightctl.service.commander import (  # noqa: E402
@@ -41,9 +42,9 @@ from flightctl.service.commander import (  # noqa: E402
 from flightctl.service.parameters import ParameterService  # noqa: E402
 from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
 from flightctl.types import AttitudeTarget, VehicleState  # noqa: E402
+from sim_bridge import eventloop, wire  # noqa: E402
 from sim_bridge.frames import world_vector  # noqa: E402
 from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
-from sim_bridge import eventloop, wire  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
@@ -51,7 +52,9 @@ _ZERO_CONTROLS = (0.0,) * 16
 _ZERO_OFFSET_Q = (0.0,) * 4
 #: The simulator's sensor and ground-truth messages: the controllers fly on ODOMETRY (float
 #: local state) and the rest is dropped without decoding it.
-SIM_IGNORED_IDS = frozenset({107, 115})
+SIM_IGNORED_IDS = edge.SIM_IGNORED_IDS
+#: The largest simulator read the compiled step path takes (a step is ~400 bytes).
+SIM_STEP_BYTES_MAX = 4096
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAV_TYPE_GCS = 2, 12, 6
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED = 1, 128
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
@@ -258,6 +261,9 @@ class Daemon:
         self._sensor_dt_us: int | None = None  # and the simulator's sensor period, as measured
         self.controls = [0.0] * 16
         self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self._sim_buf = np.zeros(SIM_STEP_BYTES_MAX, dtype=np.uint8)  # a step's bytes, for edge.sim_step_state
+        self._sim_view = memoryview(self._sim_buf)
+        self._sim_state = np.zeros(14)  # time_usec and the state edge.odometry_state writes
         self._sim_writer: asyncio.Transport | None = None
         self.stopping = asyncio.Event()
         self.sim_steps = 0
@@ -283,24 +289,29 @@ class Daemon:
         return self.boot_us * 1000 if self.options.lockstep else time.time_ns()
 
     def on_odometry(self, msg) -> None:
-        """One physics step of the simulator: state in, control tick if due, actuators out."""
+        """An ODOMETRY decoded by the simulator link's parser: :meth:`on_sim_step`."""
+        q, out = msg.q, self._sim_state
+        if not edge.odometry_state(msg.x, msg.y, msg.z, q[0], q[1], q[2], q[3], msg.vx, msg.vy, msg.vz,
+                                   msg.rollspeed, msg.pitchspeed, msg.yawspeed, out):
+            raise ValueError("cannot normalise a zero or non-finite quaternion")
+        self.on_sim_step(msg.time_usec, edge.vehicle_state(out))
+
+    def on_sim_step(self, time_usec: int, state: VehicleState) -> None:
+        """One sensor step of the simulator: state in, control tick if due, actuators out."""
         offset_s, base_us = self._clock
         if base_us is None:  # the first step after a reconnect: the vehicle clock carries on
-            base_us = msg.time_usec
+            base_us = time_usec
             self._clock = (offset_s, base_us)
-        self.sim_time_usec = msg.time_usec
-        self.now_s = offset_s + (msg.time_usec - base_us) * 1e-6
+        self.sim_time_usec = time_usec
+        self.now_s = offset_s + (time_usec - base_us) * 1e-6
         self.boot_us = round(self.now_s * 1e6)
-        state = edge.state_from_odometry_fast(
-            msg.x, msg.y, msg.z, msg.q, (msg.vx, msg.vy, msg.vz), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        )
         self.state = state
         self.commander.on_state(self.now_s, state)
         if not self.options.lockstep:
             return  # real time: the precise ticker runs the loops and answers the simulator
-        prev_us, self._prev_sensor_usec = self._prev_sensor_usec, msg.time_usec
-        if prev_us is not None and msg.time_usec - prev_us != self._sensor_dt_us:
-            self._sensor_period_changed(msg.time_usec - prev_us)
+        prev_us, self._prev_sensor_usec = self._prev_sensor_usec, time_usec
+        if prev_us is not None and time_usec - prev_us != self._sensor_dt_us:
+            self._sensor_period_changed(time_usec - prev_us)
         # The attitude loop ticks on its grid of the vehicle clock, whatever rate the simulator
         # sends sensors at (every other step of a 1 kHz stream, every step of a 500 Hz one).
         # (+250 us: a quarter of a 1 kHz step of tolerance, so a clock a microsecond short of
@@ -488,9 +499,23 @@ class Daemon:
         print(f"flightctl: simulator connected on {self.options.sim_host}:{self.options.sim_port}", flush=True)
 
     def on_sim_data(self, frames: FrameReader, data: bytes) -> None:
-        """Bytes from the simulator: each ODOMETRY is a sensor step (:meth:`on_odometry`)."""
+        """Bytes from the simulator: each ODOMETRY is a sensor step (:meth:`on_sim_step`).
+
+        A lockstep step's bytes (its ODOMETRY among the frames skipped here, nothing held
+        over) go through one compiled call, :func:`edge.sim_step_state`; anything else
+        through the parser, which gives the same state (tests/test_edge.py)."""
         if self.log is not None:
             self.log.datagram(self.log_time_ns(), "in", "sim", "", data)
+        n = len(data)
+        if n <= SIM_STEP_BYTES_MAX and frames.idle:
+            self._sim_view[:n] = data
+            out = self._sim_state
+            found = edge.sim_step_state(self._sim_buf, n, edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out)
+            if found < 0:
+                raise ValueError("cannot normalise a zero or non-finite quaternion")
+            if found:
+                self.on_sim_step(int(out[0]), edge.vehicle_state(out))
+                return
         for msg in frames.feed(data):
             if msg.get_msgId() == 331:
                 self.on_odometry(msg)

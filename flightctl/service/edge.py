@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from flightctl.types import AttitudeTarget, Reference, VehicleState, fast_new
+from sim_bridge import wire
 from sim_bridge.frames import (
     attitude_enu_from_ned,
     attitude_ned_from_enu,
@@ -17,6 +20,7 @@ from sim_bridge.frames import (
     world_vector,
     yaw_enu_from_ned,
 )
+from sim_bridge.jit import kernel
 from sim_bridge.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
@@ -50,24 +54,74 @@ def state_from_odometry(x: float, y: float, z: float, q: tuple[float, ...], v_fr
     )
 
 
-def state_from_odometry_fast(x: float, y: float, z: float, q, v_frd: Vec3, rates_frd: Vec3) -> VehicleState:
-    """:func:`state_from_odometry` written out, for the daemon's every sensor step: the
-    normalisation, ``R(q) v`` and the NED/FRD -> ENU/FLU change (a fixed signed permutation
-    of the quaternion's components) as plain float arithmetic, operation for operation, so
-    the result is the same to the bit (tests/test_edge.py); 2 us against 6 us here."""
-    w, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    n = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+@kernel("boolean(" + ", ".join(["float64"] * 13) + ", float64[::1])")
+def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
+    """:func:`state_from_odometry` written out and compiled, for the daemon's every sensor
+    step: ODOMETRY's LOCAL_NED position, quaternion, body-FRD velocity and rates in; position,
+    velocity, attitude (ENU/FLU) and body rates (FLU) out, as ``out[1:14]``. The
+    normalisation, ``R(q) v`` and the frame change (a fixed signed permutation of the
+    quaternion's components, :func:`~sim_bridge.frames.swap_attitude`) operation for
+    operation, so the result is the composition's to the bit (tests/test_edge.py). False,
+    writing nothing, for a zero or non-finite quaternion."""
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if not n > 0.0:
-        raise ValueError("cannot normalise a zero or non-finite quaternion")
-    w, qx, qy, qz = w / n, qx / n, qy / n, qz / n
+        return False
+    w, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
     xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
     wx, wy, wz = w * qx, w * qy, w * qz
-    vx, vy, vz = v_frd
     v_n = (1.0 - 2.0 * (yy + zz)) * vx + 2.0 * (xy - wz) * vy + 2.0 * (xz + wy) * vz
     v_e = 2.0 * (xy + wz) * vx + (1.0 - 2.0 * (xx + zz)) * vy + 2.0 * (yz - wx) * vz
     v_d = 2.0 * (xz - wy) * vx + 2.0 * (yz + wx) * vy + (1.0 - 2.0 * (xx + yy)) * vz
-    p, q_rate, r = rates_frd
-    return fast_new(VehicleState, ((y, x, -z), (v_e, v_n, -v_d), swap_attitude(w, qx, qy, qz), (p, -q_rate, -r)))
+    ew, ex, ey, ez = swap_attitude(w, qx, qy, qz)
+    out[1], out[2], out[3], out[4], out[5], out[6] = y, x, -z, v_e, v_n, -v_d
+    out[7], out[8], out[9], out[10], out[11], out[12], out[13] = ew, ex, ey, ez, p, -q, -r
+    return True
+
+
+# ODOMETRY's fields the state needs, by their index among its declared values (time_usec, then
+# x y z, q[4], vx vy vz, rollspeed pitchspeed yawspeed), and their byte offsets in its payload
+_ODOMETRY_STATE_FIELDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
+_ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD = wire.ODOMETRY.msgid, wire.ODOMETRY.crc_extra, wire.ODOMETRY.payload_len
+_HEADER_LEN = wire.HEADER_LEN
+_lone_frame = wire.lone_frame
+_ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELDS)
+                              for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
+
+
+def vehicle_state(out: np.ndarray) -> VehicleState:
+    """The VehicleState :func:`odometry_state` wrote into ``out``."""
+    s = out.tolist()
+    return fast_new(VehicleState, ((s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9], s[10]),
+                                   (s[11], s[12], s[13])))
+
+
+#: The simulator's messages the daemon does not read (HIL_SENSOR, HIL_STATE_QUATERNION):
+#: skipped undecoded (decoding costs ~10 us), as a table by message id for sim_step_state.
+SIM_IGNORED_IDS = frozenset({107, 115})
+SIM_SKIP_TABLE = np.array([i in SIM_IGNORED_IDS for i in range(max(SIM_IGNORED_IDS) + 1)], dtype=np.bool_)
+ODOMETRY_OFFSETS = _ODOMETRY_OFFSETS
+
+
+@kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1])")
+def sim_step_state(buf, n, skip, offsets, out):
+    """A simulator step's bytes ``buf[:n]`` straight to the vehicle state: when they are one
+    CRC-valid ODOMETRY among frames the daemon skips (:func:`sim_bridge.wire.lone_frame`),
+    its time (``out[0]``, us) and :func:`odometry_state` into ``out``, and 1; 0 when the
+    bytes need the general parser; -1 for a zero or non-finite quaternion."""
+    at = _lone_frame(buf, n, skip, _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD)
+    if at < 0:
+        return 0
+    body, body_len = at + _HEADER_LEN, np.int64(buf[at + 1])
+    raw = np.zeros(13)
+    for i in range(13):
+        o = offsets[i + 1]
+        if o + 4 <= body_len:  # past the end: a zero the sender truncated (MAVLink 2)
+            raw[i] = buf[body + o:body + o + 4].view(np.float32)[0]
+    o = offsets[0]
+    out[0] = buf[body + o:body + o + 8].view(np.uint64)[0] if o + 8 <= body_len else 0  # time_usec, first
+    ok = odometry_state(raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7], raw[8], raw[9], raw[10],
+                        raw[11], raw[12], out)
+    return 1 if ok else -1
 
 
 def _group(values: Vec3, mask: int, bits: int, name: str) -> Vec3 | None:
