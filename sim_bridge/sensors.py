@@ -212,7 +212,7 @@ def odometry_fields(state: PlantState) -> OdometryFields:
     )
 
 
-# sensor_frames' constants (Simulator's array of them), by index: the home altitude (m), whether
+# sensor_frames' constants (SensorStep.constants), by index: the home altitude (m), whether
 # each noise is on, the wind at the step's time (ENU, m/s), then this step's noise draws
 _HOME_ALT_M, _GYRO_NOISE_ON, _ACCEL_NOISE_ON, _WIND = 0, 1, 2, 3
 _GYRO_DRAWS, _ACCEL_DRAWS, SENSOR_CONSTANTS_SIZE = 6, 9, 12
@@ -264,8 +264,8 @@ _SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout
 @kernel("void(float64[::1], boolean, float64[::1], float64[::1], float64[::1], int64)")
 def sensor_step_values(x, on_ground, k, c, values, time_usec):
     """HIL_SENSOR's and ODOMETRY's changing fields at the plant step state ``x`` (its
-    :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values`` (from
-    :func:`sensor_values`; ``c`` its constants): what :func:`hil_sensor_fields` and
+    :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values``
+    (:attr:`SensorStep.values`; ``c`` is :attr:`SensorStep.constants`): what :func:`hil_sensor_fields` and
     :func:`odometry_fields` give, to the bit (tests/test_wire.py), written out.
 
     The frame changes of :mod:`sim_bridge.frames` are the fixed signs and permutations they

@@ -77,6 +77,8 @@ from sim_bridge.sensors import (  # noqa: E402
 )
 
 SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
+#: The highest home altitude (m AMSL): the barometer's ISA formula is the troposphere's (to 11 km).
+HOME_ALT_MAX_M = 11000.0
 MSG_HEARTBEAT = 0
 MSG_HIL_ACTUATOR_CONTROLS = 93
 ROTORS = 4
@@ -667,6 +669,9 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         lat, lon, alt = args.home
         if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0):
             parser.error(f"--home needs -90 < LAT < 90 and -180 <= LON <= 180 (got {lat:g}, {lon:g})")
+        if not alt <= HOME_ALT_MAX_M:
+            parser.error(f"--home ALT must be at most {HOME_ALT_MAX_M:g} m, the barometer's ISA troposphere "
+                         f"(got {alt:g})")
         home = Home(lat, lon, alt)
     airframe = load_airframe(args.airframe, args.overrides)
     return SimConfig(

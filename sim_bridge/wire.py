@@ -8,7 +8,8 @@ most of a lockstep step's budget. :class:`Codec` does the same wire format from 
 own tables (wire field order, ``struct`` layout, CRC extra, array lengths), so it is
 byte-identical to pymavlink (``tests/test_wire.py`` checks it against pymavlink's encoder and
 decoder) and uses pymavlink's CRC (``fastcrc`` underneath): no MAVLink definitions are
-written out by hand here.
+written out by hand here. The compiled paths (:func:`pack_frame`, :func:`lone_frame`) read the
+same tables and compute the same CRC by a 256-entry table.
 
 Frames are MAVLink 2, unsigned, with the payload's trailing zero bytes removed (MAVLink 2
 payload truncation, at least one byte kept), as pymavlink writes them.
@@ -193,10 +194,13 @@ def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
     """The MAVLink 2 frame of one message into ``out`` at ``pos``; returns the position after it.
 
     ``values[start:]`` are the message's fields in declared order, flattened (what
-    :meth:`Codec.pack` takes after the ids, arrays expanded), integers as exact floats;
-    ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros are
-    truncated (one byte kept) and the CRC is MCRF4XX with the message's CRC extra: the bytes
-    :meth:`Codec.pack` writes (tests/test_wire.py)."""
+    :meth:`Codec.pack` takes after the ids, arrays expanded), integers as exact floats (so
+    below 2^53); ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros
+    are truncated (one byte kept) and the CRC is MCRF4XX with the message's CRC extra: the
+    bytes :meth:`Codec.pack` writes (tests/test_wire.py). Where ``Codec.pack`` (``struct``)
+    raises, this saturates: a finite value beyond float32's range packs as an infinity, an
+    integer outside its field's range wraps; the simulator's values stay far inside both
+    (its safety limits stop the plant first)."""
     msgid, crc_extra, payload_len = layout[0, 0], layout[0, 1], layout[0, 2]
     body = pos + HEADER_LEN
     for row in range(1, layout.shape[0]):
@@ -206,7 +210,7 @@ def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
         elif code == 1:
             bits, size = np.float64(v).view(np.int64), 8
         elif code == 2 or code == 3:
-            bits, size = np.int64(v), 8  # a uint64 below 2^63 (the time fields): the same bytes
+            bits, size = np.int64(v), 8  # uint64: the time fields, exact as floats below 2^53 us (285 years)
         elif code == 4 or code == 5:
             bits, size = np.int64(v), 4
         elif code == 6 or code == 7:
@@ -224,7 +228,7 @@ def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
     crc = 0xFFFF
     end = body + n
     for i in range(pos + 1, end):  # the header after the marker and the payload, then the CRC extra
-        crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ out[i]) & 0xFF]
+        crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ np.int64(out[i])) & 0xFF]
     crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
     out[end], out[end + 1] = crc & 0xFF, crc >> 8
     return end + CRC_LEN
@@ -251,7 +255,7 @@ def lone_frame(buf, n, skip, msgid, crc_extra, payload_len):
                 return -1
             crc = 0xFFFF
             for j in range(i + 1, end):
-                crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ buf[j]) & 0xFF]
+                crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ np.int64(buf[j])) & 0xFF]
             crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
             if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
                 return -1

@@ -153,10 +153,10 @@ def _parsed_state(data: bytes):
 def _fast_state(data: bytes):
     import numpy as np
 
-    buf, out = np.zeros(4096, dtype=np.uint8), np.zeros(14)
+    buf, out, t = np.zeros(4096, dtype=np.uint8), np.zeros(14), np.zeros(1, dtype=np.uint64)
     buf[:len(data)] = np.frombuffer(data, dtype=np.uint8)
-    found = edge.sim_step_state(buf, len(data), edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out)
-    return found, ((int(out[0]), edge.vehicle_state(out)) if found == 1 else None)
+    found = edge.sim_step_state(buf, len(data), edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out, t)
+    return found, ((int(t[0]), edge.vehicle_state(out)) if found == 1 else None)
 
 
 def test_a_simulator_step_takes_the_compiled_path_to_the_parsers_state():
@@ -173,6 +173,23 @@ def test_a_simulator_step_takes_the_compiled_path_to_the_parsers_state():
         assert found == 1 and [state] == _parsed_state(data)
     found, _ = _fast_state(_sim_step_bytes(0, rng, q=[0.0] * 4))
     assert found == -1
+
+
+def test_the_compiled_path_reads_truncated_payloads_and_any_time_as_the_parser_does():
+    """MAVLink 2 drops a payload's trailing zero bytes, also part-way through a field: an
+    ODOMETRY whose last non-zero byte is the low byte of a subnormal yaw rate, with every later
+    field zero, reads the same on both paths; so does a time_usec beyond 2^53 (exact, not
+    rounded through a float)."""
+    from sim_bridge import wire
+
+    tiny = 3.6e-43  # a subnormal float32 whose upper three bytes are zero
+    for t in (2**53 + 1, 2**64 - 1, 7):
+        data = wire.ODOMETRY.pack(3, 1, 51, t, 0, 0, 0.5, -1.0, 2.0, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, 0.01, -0.02,
+                                  tiny, [0.0] * 21, [0.0] * 21, 0, 0, 0)
+        assert len(data) < 12 + wire.ODOMETRY.payload_len - 3  # truncated into the yaw rate's bytes
+        found, state = _fast_state(data)
+        assert found == 1 and [state] == _parsed_state(data)
+        assert state[0] == t and state[1].body_rate_rad_s[2] != 0.0
 
 
 def test_anything_but_one_clean_step_goes_to_the_general_parser():

@@ -309,7 +309,8 @@ def test_free_run_then_lockstep_one_step_per_actuator_message(start_sim):
     lock_wall_s = time.perf_counter() - lock_wall0
     assert _diffs(ap.sensors) == {STEP_US}  # one sensor step per message, exactly 2000 us each, no gap
     assert [o.time_usec for o in ap.odometry] == [s.time_usec for s in ap.sensors]
-    assert lock_wall_s < 1.0  # 1 s of sim time: lockstep runs faster than the wall clock
+    if not os.environ.get("NUMBA_DISABLE_JIT"):  # (interpreted, the frames take ~1 ms a step: README)
+        assert lock_wall_s < 1.0  # 1 s of sim time: lockstep runs faster than the wall clock
 
     ap.controls = None  # stop answering: the simulator sends the next step, then waits
     ap.pump_for(0.3)
@@ -454,6 +455,7 @@ def test_signal_stops_promptly_and_frees_the_port(start_sim, sig):
         (["--sensor-rate", "2000"], "--sensor-rate"),
         (["--sensor-rate", "200", "--state-rate-hz", "250"], "must divide --sensor-rate"),
         (["--airframe", "/nonexistent/airframe.yaml"], "/nonexistent/airframe.yaml"),
+        (["--home", "47", "8", "50000"], "--home ALT"),  # above the ISA troposphere the barometer model ends
     ],
 )
 def test_bad_options_exit_2_with_one_line(args, needle):

@@ -263,7 +263,8 @@ class Daemon:
         self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
         self._sim_buf = np.zeros(SIM_STEP_BYTES_MAX, dtype=np.uint8)  # a step's bytes, for edge.sim_step_state
         self._sim_view = memoryview(self._sim_buf)
-        self._sim_state = np.zeros(14)  # time_usec and the state edge.odometry_state writes
+        self._sim_state = np.zeros(14)  # the state edge.odometry_state writes (out[1:14])
+        self._sim_time_usec = np.zeros(1, dtype=np.uint64)  # and edge.sim_step_state's step time
         self._sim_writer: asyncio.Transport | None = None
         self.stopping = asyncio.Event()
         self.sim_steps = 0
@@ -503,18 +504,21 @@ class Daemon:
 
         A lockstep step's bytes (its ODOMETRY among the frames skipped here, nothing held
         over) go through one compiled call, :func:`edge.sim_step_state`; anything else
-        through the parser, which gives the same state (tests/test_edge.py)."""
+        through the parser, which gives the same state (tests/test_edge.py). A step whose
+        quaternion cannot be normalised raises ValueError on either path before any of it is
+        taken (the vehicle clock does not move)."""
         if self.log is not None:
             self.log.datagram(self.log_time_ns(), "in", "sim", "", data)
         n = len(data)
         if n <= SIM_STEP_BYTES_MAX and frames.idle:
             self._sim_view[:n] = data
             out = self._sim_state
-            found = edge.sim_step_state(self._sim_buf, n, edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out)
+            t = self._sim_time_usec
+            found = edge.sim_step_state(self._sim_buf, n, edge.SIM_SKIP_TABLE, edge.ODOMETRY_OFFSETS, out, t)
             if found < 0:
                 raise ValueError("cannot normalise a zero or non-finite quaternion")
             if found:
-                self.on_sim_step(int(out[0]), edge.vehicle_state(out))
+                self.on_sim_step(int(t[0]), edge.vehicle_state(out))
                 return
         for msg in frames.feed(data):
             if msg.get_msgId() == 331:

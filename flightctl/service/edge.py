@@ -62,7 +62,8 @@ def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
     normalisation, ``R(q) v`` and the frame change (a fixed signed permutation of the
     quaternion's components, :func:`~sim_bridge.frames.swap_attitude`) operation for
     operation, so the result is the composition's to the bit (tests/test_edge.py). False,
-    writing nothing, for a zero or non-finite quaternion."""
+    writing nothing, for a zero or NaN quaternion (whose norm is not > 0); an infinite
+    component gives a NaN attitude, as the composition does."""
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if not n > 0.0:
         return False
@@ -102,23 +103,24 @@ SIM_SKIP_TABLE = np.array([i in SIM_IGNORED_IDS for i in range(max(SIM_IGNORED_I
 ODOMETRY_OFFSETS = _ODOMETRY_OFFSETS
 
 
-@kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1])")
-def sim_step_state(buf, n, skip, offsets, out):
+@kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1], uint64[::1])")
+def sim_step_state(buf, n, skip, offsets, out, time_usec):
     """A simulator step's bytes ``buf[:n]`` straight to the vehicle state: when they are one
     CRC-valid ODOMETRY among frames the daemon skips (:func:`sim_bridge.wire.lone_frame`),
-    its time (``out[0]``, us) and :func:`odometry_state` into ``out``, and 1; 0 when the
-    bytes need the general parser; -1 for a zero or non-finite quaternion."""
+    its time into ``time_usec[0]`` (us), :func:`odometry_state` into ``out``, and 1; 0 when
+    the bytes need the general parser; -1 for a zero or NaN quaternion."""
     at = _lone_frame(buf, n, skip, _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD)
     if at < 0:
         return 0
     body, body_len = at + _HEADER_LEN, np.int64(buf[at + 1])
+    payload = np.zeros(_ODOMETRY_PAYLOAD, dtype=np.uint8)  # MAVLink 2 truncation: the rest is zeros
+    payload[:body_len] = buf[body:body + body_len]
     raw = np.zeros(13)
     for i in range(13):
         o = offsets[i + 1]
-        if o + 4 <= body_len:  # past the end: a zero the sender truncated (MAVLink 2)
-            raw[i] = buf[body + o:body + o + 4].view(np.float32)[0]
+        raw[i] = payload[o:o + 4].view(np.float32)[0]
     o = offsets[0]
-    out[0] = buf[body + o:body + o + 8].view(np.uint64)[0] if o + 8 <= body_len else 0  # time_usec, first
+    time_usec[0] = payload[o:o + 8].view(np.uint64)[0]
     ok = odometry_state(raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7], raw[8], raw[9], raw[10],
                         raw[11], raw[12], out)
     return 1 if ok else -1
