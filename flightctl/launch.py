@@ -138,7 +138,8 @@ def start_processes(
     sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     output: dict[str, list[str]] = {"sim_bridge": [], "flightctl": []}
     try:
-        _wait_line(sim, output["sim_bridge"], "listening", 20.0, echo)
+        # (generous: a first start after an install compiles its kernels first, 5-7 s here, twice that when slow)
+        _wait_line(sim, output["sim_bridge"], "listening", 60.0, echo)
     except Exception:
         sim.kill()
         raise
@@ -151,7 +152,7 @@ def start_processes(
     )
     procs = Processes(sim, daemon, ports, output)
     try:
-        _wait_line(daemon, output["flightctl"], "simulator connected", 20.0, echo)
+        _wait_line(daemon, output["flightctl"], "simulator connected", 60.0, echo)
     except Exception:
         procs.stop()
         raise
