@@ -261,7 +261,7 @@ class SensorStep:
 _SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout
 
 
-@kernel("void(float64[::1], boolean, float64[::1], float64[::1], float64[::1], int64)")
+@kernel("void(float64[::1], boolean, float64[::1], float64[::1], float64[::1], uint64)")
 def sensor_step_values(x, on_ground, k, c, values, time_usec):
     """HIL_SENSOR's and ODOMETRY's changing fields at the plant step state ``x`` (its
     :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values``
@@ -306,15 +306,15 @@ def sensor_step_values(x, on_ground, k, c, values, time_usec):
     values[o + 13], values[o + 14], values[o + 15] = p, -q, -r
 
 
-@kernel("int64(float64[::1], boolean, float64[::1], float64[::1], float64[::1], int64, int64[:, ::1],"
+@kernel("int64(float64[::1], boolean, float64[::1], float64[::1], float64[::1], uint64, int64[:, ::1],"
         " int64[:, ::1], int64, int64, int64, uint8[::1])")
 def sensor_frames(x, on_ground, k, c, values, time_usec, sensor_layout, odometry_layout, seq, sysid, compid, out):
     """One sensor step's HIL_SENSOR and ODOMETRY frames (sequence numbers ``seq``, ``seq + 1``)
     into ``out``: :func:`sensor_step_values`, then :func:`~sim_bridge.wire.pack_frame` for
     each; returns their length in bytes."""
     sensor_step_values(x, on_ground, k, c, values, time_usec)
-    end = pack_frame(values, HIL_SENSOR_VALUES, sensor_layout, seq, sysid, compid, out, 0)
-    return pack_frame(values, ODOMETRY_VALUES, odometry_layout, seq + 1, sysid, compid, out, end)
+    end = pack_frame(values, HIL_SENSOR_VALUES, sensor_layout, time_usec, seq, sysid, compid, out, 0)
+    return pack_frame(values, ODOMETRY_VALUES, odometry_layout, time_usec, seq + 1, sysid, compid, out, end)
 
 
 def geodetic_from_ned(home: Home, north_m: float, east_m: float, down_m: float) -> tuple[int, int, int]:

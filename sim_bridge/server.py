@@ -61,6 +61,7 @@ import time  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
+import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sim_bridge import eventloop, wire  # noqa: E402
@@ -77,6 +78,9 @@ from sim_bridge.sensors import (  # noqa: E402
 )
 
 SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
+#: The largest autopilot read the compiled actuator path takes (one frame is at most 93 bytes).
+ACTUATOR_READ_MAX_BYTES = 256
+_SKIP_NONE = np.zeros(1, dtype=np.bool_)  # wire.actuator_controls: no other frame may share the read
 #: The highest home altitude (m AMSL): the barometer's ISA formula is the troposphere's (to 11 km).
 HOME_ALT_MAX_M = 11000.0
 MSG_HEARTBEAT = 0
@@ -402,6 +406,10 @@ class SimServer:
         self._unlocked.set()
         self._pace_origin = (0.0, 0)  # (wall s, sim us) when lockstep engaged, for --max-speed
         self._paced = False
+        self._read_buf = np.zeros(ACTUATOR_READ_MAX_BYTES, dtype=np.uint8)  # a read, for wire.actuator_controls
+        self._read_view = memoryview(self._read_buf)
+        self._controls = np.zeros(4)  # and what it decodes
+        self._mode_flags = np.zeros(2, dtype=np.uint64)
 
     # connection events
 
@@ -453,29 +461,49 @@ class SimServer:
     # the hot path: bytes in, maybe one lockstep step out
 
     def on_data(self, link: _Link, data: bytes) -> None:
+        """Bytes from the autopilot. A read that is one HIL_ACTUATOR_CONTROLS and nothing else
+        (every lockstep answer) is decoded by one compiled call (:func:`wire.actuator_controls`),
+        anything else by the frame reader, with the same effect (tests/test_sim_bridge.py)."""
         if link is not self.link:
             return
+        n = len(data)
+        if n <= ACTUATOR_READ_MAX_BYTES and link.reader.idle:
+            self._read_view[:n] = data
+            if wire.actuator_controls(self._read_buf, n, _SKIP_NONE, wire.ACTUATOR_OFFSETS, self._controls,
+                                      self._mode_flags):
+                self._on_actuators(link, self._controls.tolist(), int(self._mode_flags[1]))
+                self._actuated()
+                return
         actuated = False
         for msg in link.reader.feed(data):
             mid = msg.get_msgId()
             if mid == MSG_HIL_ACTUATOR_CONTROLS:
-                link.actuator_messages += 1
-                link.nonfinite_controls += self.sim.apply_controls(msg.controls)
-                if self.answered < self.sent:
-                    self.answered += 1
+                self._on_actuators(link, msg.controls, msg.flags)
                 actuated = True
-                if not link.flags_warned and bool(msg.flags & 1) != self.cfg.lockstep:
-                    link.flags_warned = True
-                    self.log(f"sim_bridge: warning: the autopilot reports lockstep {'on' if msg.flags & 1 else 'off'}"
-                             f" but the simulator runs {'in lockstep' if self.cfg.lockstep else 'in real time'}",
-                             sys.stderr)
             elif mid == MSG_HEARTBEAT and not link.heartbeat_seen:
                 link.heartbeat_seen = True
                 self.log(f"sim_bridge: autopilot heartbeat (system {msg.get_srcSystem()}, component "
                          f"{msg.get_srcComponent()}, type {msg.type}, autopilot {msg.autopilot})")
             else:
                 link.ignored_messages += 1
-        if not actuated or not self.cfg.lockstep:
+        if actuated:
+            self._actuated()
+
+    def _on_actuators(self, link: _Link, controls, flags: int) -> None:
+        """One HIL_ACTUATOR_CONTROLS: its ``controls[0..3]`` become the rotor commands."""
+        link.actuator_messages += 1
+        link.nonfinite_controls += self.sim.apply_controls(controls)
+        if self.answered < self.sent:
+            self.answered += 1
+        if not link.flags_warned and bool(flags & 1) != self.cfg.lockstep:
+            link.flags_warned = True
+            self.log(f"sim_bridge: warning: the autopilot reports lockstep {'on' if flags & 1 else 'off'}"
+                     f" but the simulator runs {'in lockstep' if self.cfg.lockstep else 'in real time'}",
+                     sys.stderr)
+
+    def _actuated(self) -> None:
+        """After a read with actuator commands in it: in lockstep, the next step if it is due."""
+        if not self.cfg.lockstep:
             return
         self.last_actuator_wall_s = time.perf_counter()
         self.stall_warned = False

@@ -189,13 +189,14 @@ _CRC_TABLE = _crc_table()
 _TYPE_CODES = {"f": 0, "d": 1, "Q": 2, "q": 3, "I": 4, "i": 5, "H": 6, "h": 7, "B": 8, "b": 9}
 
 
-@kernel("int64(float64[::1], int64, int64[:, ::1], int64, int64, int64, uint8[::1], int64)")
-def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
+@kernel("int64(float64[::1], int64, int64[:, ::1], uint64, int64, int64, int64, uint8[::1], int64)")
+def pack_frame(values, start, layout, time_usec, seq, sysid, compid, out, pos):
     """The MAVLink 2 frame of one message into ``out`` at ``pos``; returns the position after it.
 
     ``values[start:]`` are the message's fields in declared order, flattened (what
     :meth:`Codec.pack` takes after the ids, arrays expanded), integers as exact floats (so
-    below 2^53); ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros
+    below 2^53), except a first field of type uint64 (the hot messages' ``time_usec``), which
+    is ``time_usec``, exact; ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros
     are truncated (one byte kept) and the CRC is MCRF4XX with the message's CRC extra: the
     bytes :meth:`Codec.pack` writes (tests/test_wire.py). Where ``Codec.pack`` (``struct``)
     raises, this saturates: a finite value beyond float32's range packs as an infinity, an
@@ -209,8 +210,10 @@ def pack_frame(values, start, layout, seq, sysid, compid, out, pos):
             bits, size = np.int64(np.float32(v).view(np.uint32)), 4
         elif code == 1:
             bits, size = np.float64(v).view(np.int64), 8
+        elif code == 2 and layout[row, 0] == 0:
+            bits, size = np.uint64(time_usec).view(np.int64), 8  # time_usec: its bytes, whatever its size
         elif code == 2 or code == 3:
-            bits, size = np.int64(v), 8  # uint64: the time fields, exact as floats below 2^53 us (285 years)
+            bits, size = np.int64(v), 8
         elif code == 4 or code == 5:
             bits, size = np.int64(v), 4
         elif code == 6 or code == 7:
@@ -266,6 +269,32 @@ def lone_frame(buf, n, skip, msgid, crc_extra, payload_len):
     return found
 
 
+# HIL_ACTUATOR_CONTROLS' id, CRC extra and payload length (for actuator_controls)
+_ACTUATOR_ID, _ACTUATOR_CRC_EXTRA, _ACTUATOR_PAYLOAD = (mavlink.MAVLink_hil_actuator_controls_message.id,
+                                                        mavlink.MAVLink_hil_actuator_controls_message.crc_extra,
+                                                        mavlink.MAVLink_hil_actuator_controls_message.unpacker.size)
+
+
+@kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1], uint64[::1])")
+def actuator_controls(buf, n, skip, offsets, controls, mode_flags):
+    """An autopilot's read ``buf[:n]`` when it is one CRC-valid HIL_ACTUATOR_CONTROLS and
+    nothing else (:func:`lone_frame`; ``skip`` marks no id): its ``controls[0..3]`` into
+    ``controls``, its mode and flags into ``mode_flags``, and 1; otherwise 0, and the caller
+    parses the bytes the general way. Fields cut by MAVLink 2 truncation read as zero."""
+    at = lone_frame(buf, n, skip, _ACTUATOR_ID, _ACTUATOR_CRC_EXTRA, _ACTUATOR_PAYLOAD)
+    if at < 0:
+        return 0
+    body_len = np.int64(buf[at + 1])
+    payload = np.zeros(_ACTUATOR_PAYLOAD, dtype=np.uint8)
+    payload[:body_len] = buf[at + HEADER_LEN:at + HEADER_LEN + body_len]
+    for i in range(4):
+        o = offsets[i]
+        controls[i] = payload[o:o + 4].view(np.float32)[0]
+    mode_flags[0] = payload[offsets[4]]
+    mode_flags[1] = payload[offsets[5]:offsets[5] + 8].view(np.uint64)[0]
+    return 1
+
+
 class FastMessage(SimpleNamespace):
     """A decoded hot message: its fields as attributes and the part of pymavlink's message
     interface the links use (``get_msgId``, ``get_type``, ``get_srcSystem``, ...)."""
@@ -298,5 +327,8 @@ ATTITUDE = Codec(mavlink.MAVLink_attitude_message)
 ATTITUDE_QUATERNION = Codec(mavlink.MAVLink_attitude_quaternion_message)
 LOCAL_POSITION_NED = Codec(mavlink.MAVLink_local_position_ned_message)
 TELEMETRY = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
+#: HIL_ACTUATOR_CONTROLS' controls[0..3], mode and flags: their byte offsets in its payload
+ACTUATOR_OFFSETS = np.array([int(row[2]) for field in (1, 2, 3, 4, 17, 18) for row in HIL_ACTUATOR_CONTROLS.layout[1:]
+                             if row[0] == field], dtype=np.int64)
 #: The codecs by message id: what the simulator link decodes without pymavlink's parser.
 BY_ID = {c.msgid: c for c in (HIL_SENSOR, ODOMETRY, HIL_STATE_QUATERNION, HIL_ACTUATOR_CONTROLS)}

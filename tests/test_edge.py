@@ -215,3 +215,26 @@ def test_anything_but_one_clean_step_goes_to_the_general_parser():
 def wire_hil_sensor_frame(step: bytes) -> bytes:
     """The first frame (HIL_SENSOR) of a step's bytes."""
     return step[:12 + step[1]]
+
+
+def test_the_compiled_actuator_frame_is_the_codecs_frame():
+    """edge.actuator_frame (the daemon's answer to every simulator step) against
+    HIL_ACTUATOR_CONTROLS packed by its codec: random commands in [0, 1], NaN and exact
+    zeros (MAVLink 2 truncation), armed (mode 129) or not (all zero, mode 1), lockstep flag,
+    any time_usec, any sequence number."""
+    import random
+
+    import numpy as np
+
+    from sim_bridge import wire
+
+    rng = random.Random(6)
+    values, out = edge.actuator_values(), np.zeros(edge.ACTUATOR_FRAME_BYTES, dtype=np.uint8)
+    for i in range(400):
+        c = [rng.choice([0.0, 1.0, math.nan, rng.random()]) for _ in range(4)]
+        armed, lockstep = rng.random() < 0.7, rng.random() < 0.5
+        t, seq = rng.choice([0, 7, 2**53 + 1, 2**64 - 1, rng.randrange(2**40)]), rng.randrange(256)
+        n = edge.actuator_frame(*c, armed, lockstep, t, seq, 1, 1, values, edge.ACTUATOR_LAYOUT, out)
+        expected = wire.HIL_ACTUATOR_CONTROLS.pack(seq, 1, 1, t, (c if armed else [0.0] * 4) + [0.0] * 12,
+                                                   129 if armed else 1, 1 if lockstep else 0)
+        assert bytes(out[:n]) == expected, (c, armed, lockstep, t)

@@ -161,6 +161,11 @@ def test_the_compiled_sensor_step_is_the_composition_to_the_bit(noise_std):
                 wire.HIL_SENSOR.pack(seq, 1, 51, t_usec, *values[1:14], FIELDS_UPDATED, 0)
                 + wire.ODOMETRY.pack(seq + 1, 1, 51, t_usec, *odometry[:2], *o[3:6], o[6:10], *o[10:16], o[16:37],
                                      o[37:58], *odometry[-3:]))
+        # time_usec goes on the wire exact, whatever its size (not through a float)
+        from sim_bridge.server import FrameReader
+
+        for t_usec in (2**53 + 1, 2**64 - 1):
+            assert [m.time_usec for m in FrameReader().feed(step.frames(t_usec, 0, 1, 51))] == [t_usec, t_usec]
 
 
 def test_the_compiled_frame_packer_writes_the_codecs_bytes():
@@ -174,5 +179,41 @@ def test_the_compiled_frame_packer_writes_the_codecs_bytes():
         for name, codec, args in _cases(rng):
             values = np.array([0.0, 0.0, *map(float, _flat(args))])
             seq, at = rng.randrange(256), rng.randrange(20)
-            end = wire.pack_frame(values, 2, codec.layout, seq, 1, 51, out, at)
+            end = wire.pack_frame(values, 2, codec.layout, args[0] if isinstance(args[0], int) else 0, seq, 1, 51,
+                                  out, at)
             assert bytes(out[at:end]) == codec.pack(seq, 1, 51, *args), name
+
+
+def test_the_compiled_actuator_read_decodes_what_the_frame_reader_decodes():
+    """sim_bridge.wire.actuator_controls (the simulator's every lockstep answer, one compiled
+    call) against FrameReader + Codec.unpack: random commands (NaN, infinities, exact zeros
+    that MAVLink 2 truncation cuts), any flags; and a read that is anything else is left to
+    the reader (0): a broken CRC, a cut frame, two frames, a HEARTBEAT with it, a signed frame."""
+    import numpy as np
+
+    from sim_bridge.server import FrameReader
+
+    rng = random.Random(9)
+    buf, controls, mode_flags = np.zeros(256, dtype=np.uint8), np.zeros(4), np.zeros(2, dtype=np.uint64)
+    skip_none = np.zeros(1, dtype=np.bool_)
+
+    def read(data: bytes) -> int:
+        buf[:len(data)] = np.frombuffer(data, dtype=np.uint8)
+        return wire.actuator_controls(buf, len(data), skip_none, wire.ACTUATOR_OFFSETS, controls, mode_flags)
+
+    for _ in range(300):
+        c = [rng.choice([0.0, 1.0, NAN, math.inf, -math.inf, rng.random()]) for _ in range(4)] + [0.0] * 12
+        flags, mode = rng.choice([0, 1, 2**63 + 1, 2**64 - 1]), rng.choice([0, 1, 129])
+        data = wire.HIL_ACTUATOR_CONTROLS.pack(rng.randrange(256), 1, 1, rng.randrange(2**64), c, mode, flags)
+        (msg,) = FrameReader().feed(data)
+        assert read(data) == 1
+        assert _same(controls.tolist(), msg.controls[:4])
+        assert int(mode_flags[0]) == msg.mode and int(mode_flags[1]) == msg.flags
+    data = wire.HIL_ACTUATOR_CONTROLS.pack(5, 1, 1, 1000, [0.5] * 4 + [0.0] * 12, 129, 1)
+    broken = bytearray(data)
+    broken[20] ^= 1
+    heartbeat = mavlink.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3).pack(mavlink.MAVLink(None, 1, 1))
+    signed = bytearray(data)
+    signed[2] = 1
+    for other in (bytes(broken), data[:-1], data + data, heartbeat + data, bytes(signed), b""):
+        assert read(other) == 0

@@ -48,7 +48,6 @@ from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
-_ZERO_CONTROLS = (0.0,) * 16
 _ZERO_OFFSET_Q = (0.0,) * 4
 #: The simulator's sensor and ground-truth messages: the controllers fly on ODOMETRY (float
 #: local state) and the rest is dropped without decoding it.
@@ -265,6 +264,8 @@ class Daemon:
         self._sim_view = memoryview(self._sim_buf)
         self._sim_state = np.zeros(14)  # the state edge.odometry_state writes (out[1:14])
         self._sim_time_usec = np.zeros(1, dtype=np.uint64)  # and edge.sim_step_state's step time
+        self._actuator_values = edge.actuator_values()  # edge.actuator_frame's scratch, and its frame:
+        self._actuator_out = np.zeros(edge.ACTUATOR_FRAME_BYTES, dtype=np.uint8)
         self._sim_writer: asyncio.Transport | None = None
         self.stopping = asyncio.Event()
         self.sim_steps = 0
@@ -404,12 +405,12 @@ class Daemon:
         writer = self._sim_writer
         if writer is None:
             return
-        armed = self.commander.armed
         mav = self.sim_mav  # its seq counts this link's frames
-        data = wire.HIL_ACTUATOR_CONTROLS.pack(
-            mav.seq, SYSTEM_ID, COMPONENT_ID, self.sim_time_usec, self.controls if armed else _ZERO_CONTROLS,
-            1 | (128 if armed else 0), 1 if self.options.lockstep else 0,
-        )
+        c, out = self.controls, self._actuator_out
+        n = edge.actuator_frame(c[0], c[1], c[2], c[3], self.commander.armed, self.options.lockstep,
+                                self.sim_time_usec, mav.seq, SYSTEM_ID, COMPONENT_ID, self._actuator_values,
+                                edge.ACTUATOR_LAYOUT, out)
+        data = out[:n].tobytes()
         mav.seq = (mav.seq + 1) & 0xFF
         writer.write(data)
         if self.log is not None:

@@ -85,8 +85,39 @@ _ODOMETRY_STATE_FIELDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
 _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD = wire.ODOMETRY.msgid, wire.ODOMETRY.crc_extra, wire.ODOMETRY.payload_len
 _HEADER_LEN = wire.HEADER_LEN
 _lone_frame = wire.lone_frame
+_pack_frame = wire.pack_frame
 _ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELDS)
                               for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
+
+
+#: HIL_ACTUATOR_CONTROLS' layout (sim_bridge.wire.Codec.layout), for actuator_frame
+ACTUATOR_LAYOUT = wire.HIL_ACTUATOR_CONTROLS.layout
+#: The size of the buffer actuator_frame writes into: an untruncated frame
+ACTUATOR_FRAME_BYTES = wire.HEADER_LEN + wire.HIL_ACTUATOR_CONTROLS.payload_len + wire.CRC_LEN
+
+
+def actuator_values() -> np.ndarray:
+    """The value array :func:`actuator_frame` fills (HIL_ACTUATOR_CONTROLS' declared fields)."""
+    return np.zeros(wire.HIL_ACTUATOR_CONTROLS.declared_size)
+
+
+@kernel("int64(float64, float64, float64, float64, boolean, boolean, uint64, int64, int64, int64, float64[::1],"
+        " int64[:, ::1], uint8[::1])")
+def actuator_frame(c1, c2, c3, c4, armed, lockstep, time_usec, seq, sysid, compid, values, layout, out):
+    """HIL_ACTUATOR_CONTROLS into ``out`` (its length returned): ``controls[0..3]`` the motor
+    commands ``c1..c4`` (normalised speed) while armed, all zero while not; mode
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, with SAFETY_ARMED while armed; flags bit 0 lockstep;
+    ``time_usec`` the simulator's step being answered. ``values`` (:func:`actuator_values`)
+    is the scratch the frame is packed from by :func:`sim_bridge.wire.pack_frame` with
+    ``layout`` (:data:`ACTUATOR_LAYOUT`) into ``out`` (at least :data:`ACTUATOR_FRAME_BYTES`):
+    the frame ``Codec.pack`` writes for the same fields (tests/test_edge.py)."""
+    if armed:
+        values[1], values[2], values[3], values[4] = c1, c2, c3, c4
+    else:
+        values[1] = values[2] = values[3] = values[4] = 0.0
+    values[17] = 129 if armed else 1
+    values[18] = 1 if lockstep else 0
+    return _pack_frame(values, 0, layout, time_usec, seq, sysid, compid, out, 0)
 
 
 def vehicle_state(out: np.ndarray) -> VehicleState:
