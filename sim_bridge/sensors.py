@@ -265,8 +265,9 @@ _SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout
 def sensor_step_values(x, on_ground, k, c, values, time_usec):
     """HIL_SENSOR's and ODOMETRY's changing fields at the plant step state ``x`` (its
     :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values``
-    (:attr:`SensorStep.values`; ``c`` is :attr:`SensorStep.constants`): what :func:`hil_sensor_fields` and
-    :func:`odometry_fields` give, to the bit (tests/test_wire.py), written out.
+    (:attr:`SensorStep.values`; ``c`` is :attr:`SensorStep.constants`): what
+    :func:`hil_sensor_fields` and :func:`odometry_fields` give, written out, exactly (a zero may
+    differ in sign, as :func:`~sim_bridge.frames.swap_attitude`'s does; tests/test_wire.py).
 
     The frame changes of :mod:`sim_bridge.frames` are the fixed signs and permutations they
     are (``q_NED_FRD = q_ENU_NED q_ENU_FLU q_FLU_FRD`` is a constant linear map of the four
