@@ -82,12 +82,13 @@ def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
 # ODOMETRY's fields the state needs, by their index among its declared values (time_usec, then
 # x y z, q[4], vx vy vz, rollspeed pitchspeed yawspeed), and their byte offsets in its payload
 _ODOMETRY_STATE_FIELDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
-_ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD = wire.ODOMETRY.msgid, wire.ODOMETRY.crc_extra, wire.ODOMETRY.payload_len
+_ODOMETRY_ID, _ODOMETRY_CRC_EXTRA = wire.ODOMETRY.msgid, wire.ODOMETRY.crc_extra
+_ODOMETRY_PAYLOAD = wire.ODOMETRY.payload_len
 _HEADER_LEN = wire.HEADER_LEN
 _lone_frame = wire.lone_frame
 _pack_frame = wire.pack_frame
-_ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELDS)
-                              for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
+ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELDS)
+                             for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
 
 
 #: HIL_ACTUATOR_CONTROLS' layout (sim_bridge.wire.Codec.layout), for actuator_frame
@@ -131,7 +132,6 @@ def vehicle_state(out: np.ndarray) -> VehicleState:
 #: skipped undecoded (decoding costs ~10 us), as a table by message id for sim_step_state.
 SIM_IGNORED_IDS = frozenset({107, 115})
 SIM_SKIP_TABLE = np.array([i in SIM_IGNORED_IDS for i in range(max(SIM_IGNORED_IDS) + 1)], dtype=np.bool_)
-ODOMETRY_OFFSETS = _ODOMETRY_OFFSETS
 
 
 @kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1], uint64[::1])")
