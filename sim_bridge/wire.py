@@ -189,6 +189,26 @@ _CRC_TABLE = _crc_table()
 _TYPE_CODES = {"f": 0, "d": 1, "Q": 2, "q": 3, "I": 4, "i": 5, "H": 6, "h": 7, "B": 8, "b": 9}
 
 
+@kernel("int64(uint8[::1], int64, int64, int64)")
+def frame_crc(buf, start, end, crc_extra):
+    """MCRF4XX of the frame at ``buf[start]`` whose payload ends at ``end``: over the header
+    after the marker and the payload, then the CRC extra (what :func:`crc16` computes)."""
+    crc = 0xFFFF
+    for i in range(start + 1, end):
+        crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ np.int64(buf[i])) & 0xFF]
+    return (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
+
+
+@kernel("uint8[::1](uint8[::1], int64, int64)")
+def padded_payload(buf, at, payload_len):
+    """The payload of the frame at ``buf[at]``, ``payload_len`` bytes: the bytes MAVLink 2
+    truncation removed are zeros again, so every field reads as the sender wrote it."""
+    body_len = np.int64(buf[at + 1])
+    payload = np.zeros(payload_len, dtype=np.uint8)
+    payload[:body_len] = buf[at + HEADER_LEN:at + HEADER_LEN + body_len]
+    return payload
+
+
 @kernel("int64(float64[::1], int64, int64[:, ::1], uint64, int64, int64, int64, uint8[::1], int64)")
 def pack_frame(values, start, layout, time_usec, seq, sysid, compid, out, pos):
     """The MAVLink 2 frame of one message into ``out`` at ``pos``; returns the position after it.
@@ -228,11 +248,8 @@ def pack_frame(values, start, layout, time_usec, seq, sysid, compid, out, pos):
     out[pos], out[pos + 1], out[pos + 2], out[pos + 3] = MARKER_V2, n, 0, 0
     out[pos + 4], out[pos + 5], out[pos + 6] = seq & 0xFF, sysid, compid
     out[pos + 7], out[pos + 8], out[pos + 9] = msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16
-    crc = 0xFFFF
     end = body + n
-    for i in range(pos + 1, end):  # the header after the marker and the payload, then the CRC extra
-        crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ np.int64(out[i])) & 0xFF]
-    crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
+    crc = frame_crc(out, pos, end, crc_extra)
     out[end], out[end + 1] = crc & 0xFF, crc >> 8
     return end + CRC_LEN
 
@@ -256,11 +273,7 @@ def lone_frame(buf, n, skip, msgid, crc_extra, payload_len):
         if mid == msgid:
             if found >= 0 or body_len > payload_len:
                 return -1
-            crc = 0xFFFF
-            for j in range(i + 1, end):
-                crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ np.int64(buf[j])) & 0xFF]
-            crc = (crc >> 8) ^ _CRC_TABLE[(crc ^ crc_extra) & 0xFF]
-            if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+            if frame_crc(buf, i, end, crc_extra) != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
                 return -1
             found = i
         elif mid >= skip.size or not skip[mid]:
@@ -284,9 +297,7 @@ def actuator_controls(buf, n, skip, offsets, controls, mode_flags):
     at = lone_frame(buf, n, skip, _ACTUATOR_ID, _ACTUATOR_CRC_EXTRA, _ACTUATOR_PAYLOAD)
     if at < 0:
         return 0
-    body_len = np.int64(buf[at + 1])
-    payload = np.zeros(_ACTUATOR_PAYLOAD, dtype=np.uint8)
-    payload[:body_len] = buf[at + HEADER_LEN:at + HEADER_LEN + body_len]
+    payload = padded_payload(buf, at, _ACTUATOR_PAYLOAD)
     for i in range(4):
         o = offsets[i]
         controls[i] = payload[o:o + 4].view(np.float32)[0]

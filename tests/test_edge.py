@@ -139,11 +139,10 @@ def _sim_step_bytes(seq: int, rng, q=None, state_due: bool = False) -> bytes:
 
 def _parsed_state(data: bytes):
     """What the daemon's general path makes of the bytes: FrameReader, then odometry_state."""
-    from flightctl.service.daemon import SIM_IGNORED_IDS
     from sim_bridge.server import FrameReader
 
     states = []
-    for msg in FrameReader(skip_ids=SIM_IGNORED_IDS).feed(data):
+    for msg in FrameReader(skip_ids=edge.SIM_IGNORED_IDS).feed(data):
         if msg.get_msgId() == 331:
             states.append((msg.time_usec, _odometry_state(msg.x, msg.y, msg.z, msg.q, (msg.vx, msg.vy, msg.vz),
                                                           (msg.rollspeed, msg.pitchspeed, msg.yawspeed))))

@@ -49,9 +49,6 @@ from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
 _ZERO_OFFSET_Q = (0.0,) * 4
-#: The simulator's sensor and ground-truth messages: the controllers fly on ODOMETRY (float
-#: local state) and the rest is dropped without decoding it.
-SIM_IGNORED_IDS = edge.SIM_IGNORED_IDS
 #: The largest simulator read the compiled step path takes (a step is ~400 bytes).
 SIM_STEP_BYTES_MAX = 4096
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAV_TYPE_GCS = 2, 12, 6
@@ -203,7 +200,7 @@ class SimLink(asyncio.Protocol):
     def __init__(self, daemon: Daemon, reconnected: bool) -> None:
         self.daemon = daemon
         self.reconnected = reconnected
-        self.frames = FrameReader(skip_ids=SIM_IGNORED_IDS)
+        self.frames = FrameReader(skip_ids=edge.SIM_IGNORED_IDS)
         self.closed: asyncio.Future = asyncio.get_running_loop().create_future()
         self.transport: asyncio.Transport | None = None
         self.last_data_s = time.monotonic()  # wall clock: a hung simulator stops sim time too

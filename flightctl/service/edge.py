@@ -84,8 +84,8 @@ def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
 _ODOMETRY_STATE_FIELDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
 _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA = wire.ODOMETRY.msgid, wire.ODOMETRY.crc_extra
 _ODOMETRY_PAYLOAD = wire.ODOMETRY.payload_len
-_HEADER_LEN = wire.HEADER_LEN
 _lone_frame = wire.lone_frame
+_padded_payload = wire.padded_payload
 _pack_frame = wire.pack_frame
 ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELDS)
                              for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
@@ -143,9 +143,7 @@ def sim_step_state(buf, n, skip, offsets, out, time_usec):
     at = _lone_frame(buf, n, skip, _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD)
     if at < 0:
         return 0
-    body, body_len = at + _HEADER_LEN, np.int64(buf[at + 1])
-    payload = np.zeros(_ODOMETRY_PAYLOAD, dtype=np.uint8)  # MAVLink 2 truncation: the rest is zeros
-    payload[:body_len] = buf[body:body + body_len]
+    payload = _padded_payload(buf, at, _ODOMETRY_PAYLOAD)
     raw = np.zeros(13)
     for i in range(13):
         o = offsets[i + 1]
