@@ -111,7 +111,7 @@ def ticker_alone(seconds: float, fifo: int, bare: bool) -> dict:
             ticker.start()
             await done
             ticker.stop()
-            return list(stats.lateness_s), stats.misses
+            return stats.lateness_window_s(), stats.misses
 
         late, misses = eventloop.run(run())
     cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0) * 100

@@ -6,6 +6,7 @@ measured by benchmarks/bench_realtime.py."""
 from __future__ import annotations
 
 import asyncio
+import math
 import sys
 import time
 
@@ -59,3 +60,36 @@ def test_ticks_are_never_early_and_every_period_is_a_tick_or_a_miss(force_thread
         assert all(started >= deadline for deadline, started in calls)
         assert sum(k - 1 for k in steps) <= stats.misses <= sum(k - 1 for k in steps) + 1
     assert len(calls) + stats.misses >= 0.4 / PERIOD_S - 1
+
+
+def test_loop_stats_summary_is_the_sorted_windows_order_statistics():
+    """The window wraps (ring buffers); the quantiles are nearest-rank over the last
+    ``window`` ticks, as sorting them gives."""
+    import random
+
+    rng = random.Random(7)
+    window = 50
+    stats = LoopStats("test", PERIOD_S, window=window)
+    assert math.isnan(stats.summary()["lateness_p99_us"])
+    started, late, compute = [], [], []
+    for k in range(173):
+        deadline = k * PERIOD_S
+        lateness = rng.choice((0.0, rng.random() * 3e-4, -1e-5))  # early counts as on time
+        started.append(deadline + lateness)
+        late.append(max(started[-1] - deadline, 0.0))
+        compute.append(rng.random() * 1e-4)
+        stats.record(deadline, started[-1], compute[-1])
+    stats.miss(3)
+
+    def pct(values, q):
+        ordered = sorted(values[-window:])
+        return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))] * 1e6
+
+    s = stats.summary()
+    periods = [b - a for a, b in zip(started, started[1:])][-window:]
+    assert s["ticks"] == 173 and s["misses"] == 3 and s["miss_fraction"] == 3 / 176
+    assert s["lateness_p50_us"] == pct(late, 0.5) and s["lateness_p99_us"] == pct(late, 0.99)
+    assert s["lateness_max_us"] == max(late[-window:]) * 1e6
+    assert s["compute_p50_us"] == pct(compute, 0.5) and s["compute_p99_us"] == pct(compute, 0.99)
+    assert s["period_mean_us"] == pytest.approx(sum(periods) / window * 1e6, rel=1e-12)
+    assert stats.lateness_window_s() == late[-window:]

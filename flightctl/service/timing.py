@@ -24,8 +24,9 @@ import math
 import os
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
+
+import numpy as np
 
 #: How early the timer fires before each deadline; the tick spins the rest, so this is also
 #: what the spin costs (at most 5 % of a core at 500 Hz). Measured side by side with
@@ -35,7 +36,12 @@ SPIN_LEAD_S = 100e-6
 
 
 class LoopStats:
-    """Period, lateness and misses of one loop, over a window of recent ticks."""
+    """Period, lateness and misses of one loop, over a window of recent ticks.
+
+    The window is three ring buffers (numpy): the daemon sends the summary once a second
+    (NAMED_VALUE_FLOAT), and sorting two 5000-long deques for it took 1.9 ms of the event
+    loop, a stall in real time and 2 % of a lockstep flight; the quantiles are now found by
+    partition (the same order statistics)."""
 
     def __init__(self, name: str, period_s: float, window: int = 5000) -> None:
         self.name = name
@@ -43,43 +49,69 @@ class LoopStats:
         self.ticks = 0
         self.misses = 0
         self._last_s: float | None = None
-        self.periods_s: deque[float] = deque(maxlen=window)
-        self.lateness_s: deque[float] = deque(maxlen=window)
-        self.compute_s: deque[float] = deque(maxlen=window)
+        self._window = window
+        self._periods_s = np.zeros(window)
+        self._lateness_s = np.zeros(window)
+        self._compute_s = np.zeros(window)
+        self._periods = 0  # periods recorded (one fewer than ticks)
 
     def record(self, deadline_s: float, started_s: float, compute_s: float) -> None:
         """One tick: when it was due and when it started (on the loop's clock: sim time in
         lockstep, wall time in real time) and how long it computed (wall)."""
+        i = self.ticks % self._window
         self.ticks += 1
-        if self._last_s is not None:
-            self.periods_s.append(started_s - self._last_s)
+        last = self._last_s
+        if last is not None:
+            self._periods_s[self._periods % self._window] = started_s - last
+            self._periods += 1
         self._last_s = started_s
-        self.lateness_s.append(max(started_s - deadline_s, 0.0))
-        self.compute_s.append(compute_s)
+        late = started_s - deadline_s
+        self._lateness_s[i] = late if late > 0.0 else 0.0
+        self._compute_s[i] = compute_s
 
     def miss(self, count: int = 1) -> None:
         self.misses += count
 
     @staticmethod
-    def _percentile(ordered, q: float) -> float:
-        """The ``q`` quantile of the already sorted ``ordered`` (NaN if empty)."""
-        if not ordered:
-            return math.nan
-        return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))]
+    def _window_of(ring: np.ndarray, count: int) -> np.ndarray:
+        """The ``count`` values recorded in ``ring`` (all of it once full), oldest first."""
+        size = ring.size
+        if count <= size:
+            return ring[:count]
+        start = count % size
+        return np.concatenate((ring[start:], ring[:start]))
+
+    def lateness_window_s(self) -> list[float]:
+        """The lateness of the ticks in the window, oldest first."""
+        return self._window_of(self._lateness_s, self.ticks).tolist()
+
+    @staticmethod
+    def _quantiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+        """Each ``q`` quantile of ``values``: the element at rank ``round(q (n - 1))`` in sorted
+        order (NaN if empty), found by one partition."""
+        n = values.size
+        if n == 0:
+            return [math.nan] * len(qs)
+        ranks = [min(n - 1, int(q * (n - 1) + 0.5)) for q in qs]
+        parted = np.partition(values, sorted(set(ranks)))
+        return [float(parted[k]) for k in ranks]
 
     def summary(self) -> dict[str, float]:
         total = self.ticks + self.misses
-        late, compute = sorted(self.lateness_s), sorted(self.compute_s)  # once each (the window is 5000 long)
+        filled = min(self.ticks, self._window)
+        late50, late99, late_max = self._quantiles(self._lateness_s[:filled], (0.5, 0.99, 1.0))
+        compute50, compute99 = self._quantiles(self._compute_s[:filled], (0.5, 0.99))
+        periods = self._periods_s[:min(self._periods, self._window)]
         return {
             "ticks": float(self.ticks),
             "misses": float(self.misses),
             "miss_fraction": self.misses / total if total else 0.0,
-            "period_mean_us": (sum(self.periods_s) / len(self.periods_s) * 1e6) if self.periods_s else math.nan,
-            "lateness_p50_us": self._percentile(late, 0.5) * 1e6,
-            "lateness_p99_us": self._percentile(late, 0.99) * 1e6,
-            "lateness_max_us": (late[-1] * 1e6) if late else math.nan,
-            "compute_p50_us": self._percentile(compute, 0.5) * 1e6,
-            "compute_p99_us": self._percentile(compute, 0.99) * 1e6,
+            "period_mean_us": float(periods.mean()) * 1e6 if periods.size else math.nan,
+            "lateness_p50_us": late50 * 1e6,
+            "lateness_p99_us": late99 * 1e6,
+            "lateness_max_us": late_max * 1e6,
+            "compute_p50_us": compute50 * 1e6,
+            "compute_p99_us": compute99 * 1e6,
         }
 
     def line(self) -> str:
