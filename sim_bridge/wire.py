@@ -306,6 +306,56 @@ def actuator_controls(buf, n, skip, offsets, controls, mode_flags):
     return 1
 
 
+@kernel("int64(float64[::1], int64[:, ::1], int64[:, ::1], int64, uint64, int64, int64, int64, uint8[::1])")
+def pack_frames(values, frames, layouts, mask, time_usec, seq, sysid, compid, out):
+    """The frames of the messages ``mask`` selects (bit ``k`` for ``frames[k]``: its values'
+    start, its layout's first and last row in ``layouts``), one after the other into ``out``
+    by :func:`pack_frame`, with sequence numbers from ``seq`` on; returns their length."""
+    pos = 0
+    for k in range(frames.shape[0]):
+        if (mask >> k) & 1:
+            pos = pack_frame(values, frames[k, 0], layouts[frames[k, 1]:frames[k, 2]], time_usec, seq, sysid, compid,
+                             out, pos)
+            seq += 1
+    return pos
+
+
+class FrameBatch:
+    """Several message types packed together by one compiled call (:func:`pack_frames`): a
+    burst of telemetry, each message's fields set by :meth:`set`, the ones due selected by a
+    bit mask. The bytes are :meth:`Codec.pack`'s for each selected message, in the batch's
+    order, with consecutive sequence numbers (tests/test_wire.py)."""
+
+    def __init__(self, codecs: tuple[Codec, ...]) -> None:
+        if len(codecs) > 62:
+            raise ValueError("a batch selects its messages by the bits of one int64")
+        self.codecs = codecs
+        rows, starts, frames = 0, 0, []
+        for codec in codecs:
+            frames.append((starts, rows, rows + codec.layout.shape[0]))
+            starts += codec.declared_size
+            rows += codec.layout.shape[0]
+        self._frames = np.array(frames, dtype=np.int64)
+        self._layouts = np.ascontiguousarray(np.concatenate([c.layout for c in codecs]))
+        self._values = np.zeros(starts)
+        self._out = np.zeros(sum(HEADER_LEN + c.payload_len + CRC_LEN for c in codecs), dtype=np.uint8)
+        #: message id -> (its mask bit, the slice of the values array its fields fill)
+        self.slots = {c.msgid: (1 << k, slice(int(f[0]), int(f[0]) + c.declared_size))
+                      for k, (c, f) in enumerate(zip(codecs, frames))}
+
+    def set(self, msgid: int, declared) -> int:
+        """The fields of message ``msgid`` in declared order, arrays flattened and integers as
+        exact floats; returns its mask bit."""
+        bit, values = self.slots[msgid]
+        self._values[values] = declared
+        return bit
+
+    def pack(self, mask: int, seq: int, sysid: int, compid: int, time_usec: int = 0) -> bytes:
+        """The selected messages' frames, sequence numbers from ``seq`` (one each)."""
+        n = pack_frames(self._values, self._frames, self._layouts, mask, time_usec, seq, sysid, compid, self._out)
+        return self._out[:n].tobytes()
+
+
 class FastMessage(SimpleNamespace):
     """A decoded hot message: its fields as attributes and the part of pymavlink's message
     interface the links use (``get_msgId``, ``get_type``, ``get_srcSystem``, ...)."""
@@ -333,11 +383,13 @@ HIL_SENSOR = Codec(mavlink.MAVLink_hil_sensor_message)
 ODOMETRY = Codec(mavlink.MAVLink_odometry_message)
 HIL_STATE_QUATERNION = Codec(mavlink.MAVLink_hil_state_quaternion_message)
 HIL_ACTUATOR_CONTROLS = Codec(mavlink.MAVLink_hil_actuator_controls_message)
-#: The daemon's 50 Hz telemetry, packed (not decoded) the same way.
+#: The daemon's 50 Hz and 10 Hz telemetry, packed (not decoded) the same way.
 ATTITUDE = Codec(mavlink.MAVLink_attitude_message)
 ATTITUDE_QUATERNION = Codec(mavlink.MAVLink_attitude_quaternion_message)
 LOCAL_POSITION_NED = Codec(mavlink.MAVLink_local_position_ned_message)
-TELEMETRY = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED)
+GLOBAL_POSITION_INT = Codec(mavlink.MAVLink_global_position_int_message)
+SERVO_OUTPUT_RAW = Codec(mavlink.MAVLink_servo_output_raw_message)
+TELEMETRY = (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW)
 #: HIL_ACTUATOR_CONTROLS' controls[0..3], mode and flags: their byte offsets in its payload
 ACTUATOR_OFFSETS = np.array([int(row[2]) for field in (1, 2, 3, 4, 17, 18) for row in HIL_ACTUATOR_CONTROLS.layout[1:]
                              if row[0] == field], dtype=np.int64)

@@ -15,6 +15,7 @@ import sys
 import pytest
 
 from flightctl.client import NAN, Client, param_value
+from flightctl.flight import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -85,6 +86,31 @@ def test_arm_takeoff_offboard_position_and_velocity_then_land_and_disarm(stack):
     assert abs(api.local_position().z) < 0.03
     if not any("auto-disarmed" in t for t in api.statustexts):
         api.wait("STATUSTEXT", 5.0, lambda m: "auto-disarmed" in m.text)
+
+
+def test_the_10_hz_streams_report_the_hover(stack):
+    """GLOBAL_POSITION_INT from PX4's default home (47.397742 N, 8.545594 E, 488 m) and
+    SERVO_OUTPUT_RAW (the motor commands as PWM) agree with LOCAL_POSITION_NED and the hover
+    speed, hovering after take-off."""
+    api = stack.api
+    take_off(api, 1.0)
+    api.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == HOLD)
+    glob, servo = api.wait("GLOBAL_POSITION_INT", 5.0), api.wait("SERVO_OUTPUT_RAW", 5.0)
+    pos = api.local_position()
+    assert math.dist((pos.x, pos.y, pos.z), (0.0, 0.0, -1.0)) < 0.02
+    assert glob.lat == pytest.approx((47.397742 + math.degrees(pos.x / 6378137.0)) * 1e7, abs=200)  # 2 cm
+    east_deg = math.degrees(pos.y / (6378137.0 * math.cos(math.radians(47.397742))))
+    assert glob.lon == pytest.approx((8.545594 + east_deg) * 1e7, abs=300)
+    assert glob.relative_alt == pytest.approx(-pos.z * 1000, abs=20) and glob.alt - glob.relative_alt == 488000
+    assert (glob.vx, glob.vy, glob.vz) == (pytest.approx(0, abs=5),) * 3  # cm/s
+    heading_cdeg = math.degrees(api.last["ATTITUDE"].yaw) % 360.0 * 100  # ENU yaw 0 (east): 9000
+    assert abs((glob.hdg - heading_cdeg + 18000) % 36000 - 18000) < 50
+    airframe = load_setup().airframe  # the daemon's default parameters
+    hover_pwm = 1000 + 1000 * airframe.hover_rotor_speed_rad_s / airframe.max_rotor_speed_rad_s
+    outputs = [servo.servo1_raw, servo.servo2_raw, servo.servo3_raw, servo.servo4_raw]
+    assert all(abs(pwm - hover_pwm) < 30 for pwm in outputs), (outputs, hover_pwm)
+    assert servo.servo5_raw == 1000 and servo.servo9_raw == 0  # unused outputs; no outputs 9-16
+    assert api.command(512, 33).result == 0  # REQUEST_MESSAGE of a streamed one: sent at once as well
 
 
 def test_each_link_numbers_its_frames(stack):

@@ -31,6 +31,13 @@ def _cases(rng: random.Random):
     yield "attitude", wire.ATTITUDE, (rng.randrange(2**32), *[f() for _ in range(6)])
     yield "attitude_quaternion", wire.ATTITUDE_QUATERNION, (rng.randrange(2**32), *[f() for _ in range(7)], [0.0] * 4)
     yield "local_position_ned", wire.LOCAL_POSITION_NED, (rng.randrange(2**32), *[f() for _ in range(6)])
+    # and its 10 Hz streams (integer fields)
+    yield "global_position_int", wire.GLOBAL_POSITION_INT, (
+        rng.randrange(2**32), rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31),
+        rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31), rng.randrange(-2**15, 2**15),
+        rng.randrange(-2**15, 2**15), rng.randrange(-2**15, 2**15), rng.randrange(2**16))
+    yield "servo_output_raw", wire.SERVO_OUTPUT_RAW, (rng.randrange(2**32), rng.randrange(256),
+                                                      *[rng.randrange(2**16) for _ in range(16)])
     yield "attitude", wire.ATTITUDE, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # all zeros: one payload byte is kept
     # trailing zeros: MAVLink 2 truncates the payload
     yield "hil_actuator_controls", wire.HIL_ACTUATOR_CONTROLS, (rng.randrange(2**40), [f() for _ in range(4)] + [0.0] * 12,
@@ -217,3 +224,25 @@ def test_the_compiled_actuator_read_decodes_what_the_frame_reader_decodes():
     signed[2] = 1
     for other in (bytes(broken), data[:-1], data + data, heartbeat + data, bytes(signed), b""):
         assert read(other) == 0
+
+
+def test_a_frame_batch_packs_what_the_codecs_pack():
+    """wire.FrameBatch (the daemon's telemetry burst, one compiled call per link): for every
+    selection of its messages, the frames Codec.pack writes for the same fields, in the
+    batch's order, with consecutive sequence numbers (wrapping past 255)."""
+    rng = random.Random(5)
+    batch = wire.FrameBatch(wire.TELEMETRY)
+    for _ in range(40):
+        cases = {codec.msgid: (codec, args) for _, codec, args in _cases(rng) if codec in wire.TELEMETRY}
+        mask = 0
+        for msgid, (codec, args) in cases.items():
+            if rng.random() < 0.6:
+                mask |= batch.set(msgid, _flat(args))
+        seq = rng.randrange(256)
+        expected, k = b"", 0
+        for codec in wire.TELEMETRY:
+            if mask & batch.slots[codec.msgid][0]:
+                expected += codec.pack((seq + k) & 0xFF, 1, 1, *cases[codec.msgid][1])
+                k += 1
+        assert batch.pack(mask, seq, 1, 1) == expected
+    assert batch.pack(0, 0, 1, 1) == b""

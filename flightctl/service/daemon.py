@@ -48,7 +48,6 @@ from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
 from sim_bridge.server import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
-_ZERO_OFFSET_Q = (0.0,) * 4
 #: The largest simulator read the compiled step path takes (a step is ~400 bytes).
 SIM_STEP_BYTES_MAX = 4096
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAV_TYPE_GCS = 2, 12, 6
@@ -153,8 +152,9 @@ class Link(asyncio.DatagramProtocol):
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         return data
 
-    def send_many(self, msgs) -> None:
-        """Send a burst of messages packed several frames to a datagram (as PX4's UDP link does).
+    def send_many(self, msgs, frames: wire.FrameBatch | None = None, mask: int = 0) -> None:
+        """Send a burst of messages packed several frames to a datagram (as PX4's UDP link does):
+        first the messages of ``frames`` that ``mask`` selects, then ``msgs`` (pymavlink's).
 
         A ground station reads one datagram per turn of its loop (MAVProxy's turn is ~13 ms),
         so a parameter list sent a frame per datagram takes about a second to be read.
@@ -162,6 +162,10 @@ class Link(asyncio.DatagramProtocol):
         if self.transport is None:
             return
         batch = b""
+        if mask:
+            mav = self.mav
+            batch = frames.pack(mask, mav.seq, mav.srcSystem, mav.srcComponent)  # type: ignore[union-attr]
+            mav.seq = (mav.seq + mask.bit_count()) & 0xFF
         for msg in msgs:
             data = self._frame(msg)
             if batch and len(batch) + len(data) > DATAGRAM_BYTES:
@@ -176,20 +180,6 @@ class Link(asyncio.DatagramProtocol):
         log = self.daemon.log
         if log is not None:
             log.datagram(self.daemon.log_time_ns(), "out", self.name, f"{self.remote[0]}:{self.remote[1]}", data)
-
-
-class WireMessage:
-    """A message packed by a :mod:`sim_bridge.wire` codec (one ``struct`` call): the part of a
-    pymavlink message :meth:`Link.send` uses, ``pack(mav)`` with the link's sequence and ids."""
-
-    __slots__ = ("codec", "fields")
-
-    def __init__(self, codec: wire.Codec, *fields) -> None:
-        self.codec = codec
-        self.fields = fields
-
-    def pack(self, mav) -> bytes:
-        return self.codec.pack(mav.seq, mav.srcSystem, mav.srcComponent, *self.fields)
 
 
 class SimLink(asyncio.Protocol):
@@ -242,6 +232,11 @@ class Daemon:
         self.sim_mav.robust_parsing = True
         self.links: list[Link] = []
         self.streams = {mid: [interval, 0.0] for mid, interval in DEFAULT_STREAMS.items()}
+        # The 50 Hz and 10 Hz streams are packed together by one compiled call per link
+        # (sim_bridge.wire.FrameBatch: Codec.pack's bytes; pymavlink's encoders took ~50 us a
+        # burst); their fields come from telemetry_fields.
+        self.telemetry_frames = wire.FrameBatch(wire.TELEMETRY)
+        self._ned_of: tuple = (None, None)  # (state, its NED/FRD attitude and position): once per state
         self._telemetry_due_s = -math.inf  # telemetry(): no stream can be due before this (vehicle s)
         self.state: VehicleState | None = None
         self.now_s = 0.0
@@ -688,23 +683,32 @@ class Daemon:
             return
         builders = None
         burst: list = []  # the messages of the streams due now: one datagram per link (as PX4 packs them)
+        mask = 0  # and those of them packed by self.telemetry_frames
+        frames = self.telemetry_frames
+        slots = frames.slots
         due = math.inf
         for mid, stream in self.streams.items():
             interval, last = stream
             if now - last >= interval - 1e-9:
                 stream[1] = last = now
-                if builders is None:
-                    builders = self._builders()
-                if not self._nothing_to_say(mid):
+                if self._nothing_to_say(mid):
+                    pass
+                elif mid in slots:
+                    mask |= frames.set(mid, self.telemetry_fields(mid))
+                else:
+                    if builders is None:
+                        builders = self._builders()
                     burst.append(builders[mid])
-            due = min(due, last + interval)
+            next_s = last + interval
+            if next_s < due:
+                due = next_s
         # the earliest time a stream can be due, less a microsecond: the test above decides
         self._telemetry_due_s = due - 1e-6
-        if burst and self.links:
+        if (burst or mask) and self.links:
             built = [build(self.links[0].mav) for build in burst]
             messages = [msg for b in built for msg in (b if isinstance(b, list) else (b,))]
             for link in self.links:
-                link.send_many(messages)
+                link.send_many(messages, frames, mask)
 
     def _nothing_to_say(self, mid: int) -> bool:
         """Before the first state, only HEARTBEAT and AUTOPILOT_VERSION have contents."""
@@ -712,12 +716,17 @@ class Daemon:
 
     def send_message(self, mid: int, link: Link | None = None, builders=None) -> bool:
         """Send message ``mid`` now (to one link or all); False if it is not one we send."""
-        build = (builders or self._builders()).get(mid)
-        if build is None:
+        batched = mid in self.telemetry_frames.slots
+        build = None if batched else (builders or self._builders()).get(mid)
+        if build is None and not batched:
             return False
         if self._nothing_to_say(mid):
             return True  # nothing to say yet; the request itself is fine
-        if link is None:
+        if batched:
+            mask = self.telemetry_frames.set(mid, self.telemetry_fields(mid))
+            for target in self.links if link is None else (link,):
+                target.send_many((), self.telemetry_frames, mask)
+        elif link is None:
             self.broadcast(build)
         else:
             built = build(link.mav)
@@ -726,7 +735,7 @@ class Daemon:
         return True
 
     def _builders(self):
-        c, s = self.commander, self.state
+        c = self.commander
         t_ms = self.time_boot_ms()
 
         def heartbeat(m):
@@ -738,35 +747,6 @@ class Daemon:
             health = SENSORS_PRESENT | (PREARM_CHECK if c.prearm_failure() is None else 0)
             present = SENSORS_PRESENT | PREARM_CHECK
             return m.sys_status_encode(present, present, health, 0, 4200, -1, -1, 0, 0, 0, 0, 0, 0)
-
-        # The 50 Hz streams are packed by sim_bridge.wire's codecs (byte-identical to
-        # pymavlink's, a tenth of the cost: tests/test_wire.py).
-        def attitude(m):
-            q, (roll, pitch, yaw), (p, qr, r) = edge.attitude_ned(s)
-            return WireMessage(wire.ATTITUDE, t_ms, roll, pitch, yaw, p, qr, r)
-
-        def attitude_quaternion(m):
-            q, _, (p, qr, r) = edge.attitude_ned(s)
-            return WireMessage(wire.ATTITUDE_QUATERNION, t_ms, q[0], q[1], q[2], q[3], p, qr, r, _ZERO_OFFSET_Q)
-
-        def local_position(m):
-            (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
-            return WireMessage(wire.LOCAL_POSITION_NED, t_ms, x, y, z, vx, vy, vz)
-
-        def global_position(m):
-            (x, y, z), (vx, vy, vz) = edge.local_position_ned(s)
-            lat = HOME_LAT_DEG + math.degrees(x / EARTH_RADIUS_M)
-            lon = HOME_LON_DEG + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
-            _, (_, _, yaw), _ = edge.attitude_ned(s)
-            hdg = int(math.degrees(yaw) % 360.0 * 100)
-            return m.global_position_int_encode(
-                t_ms, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT_M - z) * 1000), int(-z * 1000),
-                int(vx * 100), int(vy * 100), int(vz * 100), hdg,
-            )
-
-        def servo_output(m):
-            pwm = [int(1000 + 1000 * u) if c.armed else 900 for u in self.controls[:8]]
-            return m.servo_output_raw_encode(self.boot_us & 0xFFFFFFFF, 0, *pwm)
 
         def home(m):
             hx, hy, hz = world_vector(c.home_m)
@@ -790,9 +770,36 @@ class Daemon:
                 [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18,
             )
 
-        return {0: heartbeat, 1: sys_status, 30: attitude, 31: attitude_quaternion, 32: local_position,
-                33: global_position, 36: servo_output, 242: home, 245: extended_sys_state, 148: autopilot_version,
+        return {0: heartbeat, 1: sys_status, 242: home, 245: extended_sys_state, 148: autopilot_version,
                 251: named_values}
+
+    def telemetry_fields(self, mid: int) -> tuple:
+        """The fields of stream ``mid`` (one of ``telemetry_frames``') in declared order,
+        arrays flattened, integers as exact floats: what its codec packs."""
+        s = self.state
+        ned_state, ned = self._ned_of
+        if ned_state is not s:
+            ned = (edge.attitude_ned(s), edge.local_position_ned(s))
+            self._ned_of = (s, ned)
+        (q, (roll, pitch, yaw), (p, qr, r)), ((x, y, z), (vx, vy, vz)) = ned
+        t_ms = self.time_boot_ms()
+        if mid == 30:  # ATTITUDE
+            return (t_ms, roll, pitch, yaw, p, qr, r)
+        if mid == 31:  # ATTITUDE_QUATERNION (repr_offset_q: none)
+            return (t_ms, q[0], q[1], q[2], q[3], p, qr, r, 0.0, 0.0, 0.0, 0.0)
+        if mid == 32:  # LOCAL_POSITION_NED
+            return (t_ms, x, y, z, vx, vy, vz)
+        if mid == 33:  # GLOBAL_POSITION_INT, from the configured home
+            lat = HOME_LAT_DEG + math.degrees(x / EARTH_RADIUS_M)
+            lon = HOME_LON_DEG + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+            hdg = int(math.degrees(yaw) % 360.0 * 100)
+            return (t_ms, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT_M - z) * 1000), int(-z * 1000),
+                    int(vx * 100), int(vy * 100), int(vz * 100), hdg)
+        if mid == 36:  # SERVO_OUTPUT_RAW: the eight first outputs in PWM us (900 disarmed)
+            armed = self.commander.armed
+            pwm = [int(1000 + 1000 * u) if armed else 900 for u in self.controls[:8]]
+            return (self.boot_us & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0, 0, 0, 0, 0)
+        raise KeyError(mid)
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
