@@ -498,20 +498,36 @@ class Quadrotor:
                     return self.status, i + 1
             return self.status, n
         c1, c2, c3, c4 = rotor_speed_cmd_rad_s
-        x = self._x
-        taken, code, on_ground = run_steps(x, c1, c2, c3, c4, self._k, self._air, n, self._bounds)
+        taken, code, on_ground = run_steps(self._x, c1, c2, c3, c4, self._k, self._air, n, self._bounds)
+        self.took_steps(taken, code, on_ground)
+        return self.status, taken
+
+    @property
+    def steps_compiled(self) -> bool:
+        """Whether :meth:`step_many` runs compiled (:func:`run_steps` on :attr:`run_steps_arrays`):
+        the plant is running and the air is still (or there is no drag)."""
+        return self.status is _RUNNING and not self._air_moves
+
+    @property
+    def run_steps_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`run_steps`' arrays for this plant: state (in place), constants, air, bounds.
+        A caller that runs it itself (sim_bridge.lockstep) reports with :meth:`took_steps`."""
+        return self._x, self._k, self._air, self._bounds
+
+    def took_steps(self, taken: int, code: int, on_ground: int) -> None:
+        """What :func:`run_steps` returned, after it ran on :attr:`run_steps_arrays`: the clock,
+        the state as read from the array, the floor contact and the exit status."""
         completed = taken - 1 if code == 1 else taken
         if completed:
             self._steps += completed
             self.t_s = self._t0_s + self._steps * self.dt_s
-            s = x.tolist()
+            s = self._x.tolist()
             self._thrust_n = s[_THRUST_END]
             del s[_STATE_SIZE:]
             self._s = s
             self._on_ground = on_ground == 1
         if code:
             self.status = _EXIT_CODES[code]
-        return self.status, taken
 
     def _ground_contact(self, s: list[float]) -> None:
         """Inelastic floor: no sinking; while thrust cannot lift, the vehicle rests.

@@ -64,7 +64,7 @@ from dataclasses import dataclass  # noqa: E402
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_bridge import eventloop, wire  # noqa: E402
+from sim_bridge import eventloop, lockstep, wire  # noqa: E402
 from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, Airframe, load_airframe  # noqa: E402
 from sim_bridge.argtypes import finite_float, non_negative_float, port, positive_float, positive_int
 from sim_bridge.paramfile import ParamError  # noqa: E402
@@ -81,6 +81,7 @@ SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
 #: The largest autopilot read the compiled actuator path takes (one frame is at most 93 bytes).
 ACTUATOR_READ_MAX_BYTES = 256
 _SKIP_NONE = np.zeros(1, dtype=np.bool_)  # wire.actuator_controls: no other frame may share the read
+_SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout  # for lockstep.exchange
 #: The highest home altitude (m AMSL): the barometer's ISA formula is the troposphere's (to 11 km).
 HOME_ALT_MAX_M = 11000.0
 MSG_HEARTBEAT = 0
@@ -154,6 +155,10 @@ class Simulator:
         self.w_max = cfg.airframe.max_rotor_speed_rad_s
         self.step_index = 0
         self.commands = [0.0] * ROTORS
+        self._exchange_commands = np.zeros(ROTORS)  # lockstep.exchange's rotor commands,
+        self._exchange_result = np.zeros(lockstep.RESULT_SIZE, dtype=np.int64)  # results and frames:
+        self._exchange_out = np.zeros(2 * (wire.HEADER_LEN + wire.CRC_LEN) + wire.HIL_SENSOR.payload_len
+                                      + wire.ODOMETRY.payload_len, dtype=np.uint8)
         self.plant_exits = 0
         self._log = log
         self._attitude0 = quat_from_euler(0.0, 0.0, cfg.initial_yaw_rad)
@@ -207,7 +212,10 @@ class Simulator:
     def advance_to_next_sensor_step(self) -> None:
         """Physics steps with the current commands up to the next sensor step: :meth:`advance`
         repeated, in one compiled call while the plant runs (:meth:`Quadrotor.step_many`)."""
-        n = self.sensor_divider - self.step_index % self.sensor_divider
+        self._advance(self.sensor_divider - self.step_index % self.sensor_divider)
+
+    def _advance(self, n: int) -> None:
+        """``n`` physics steps with the current commands (a plant that stops is put back)."""
         while n > 0:
             status, taken = self.plant.step_many(self.commands, n)
             self.step_index += taken
@@ -221,11 +229,46 @@ class Simulator:
 
     def step_bytes(self) -> bytes:
         """The current step's messages: HIL_SENSOR, ODOMETRY [, HIL_STATE_QUATERNION]."""
+        return self._with_state(self.sensors.frames(self.time_usec, self.mav.seq, SYSTEM_ID, COMPONENT_ID))
+
+    def lockstep_exchange(self, buf: np.ndarray, n: int, controls: np.ndarray,
+                          mode_flags: np.ndarray) -> tuple[int, bytes] | None:
+        """A lockstep answer ``buf[:n]``, when it is one lone HIL_ACTUATOR_CONTROLS: its
+        controls applied, the physics stepped to the next sensor step and that step's bytes,
+        with :func:`sim_bridge.lockstep.exchange` doing all four in one compiled call where it
+        can (still air or no drag, no sensor noise); ``(non-finite controls, bytes)``, the
+        same as :meth:`apply_controls`, :meth:`advance_to_next_sensor_step` and
+        :meth:`step_bytes` in turn. None, with nothing changed, for any other read (and
+        where the compiled call cannot run): the caller takes the stages one by one."""
+        plant, sensors = self.plant, self.sensors.sensor_frames_arguments
+        if sensors is None or not plant.steps_compiled:
+            return None
+        x, k, c, values = sensors
+        _, _, air, bounds = plant.run_steps_arrays
+        steps = self.sensor_divider - self.step_index % self.sensor_divider
+        time_usec = (self.step_index + steps) * 1_000_000 // self.rate_hz
+        result, out = self._exchange_result, self._exchange_out
+        if not lockstep.exchange(buf, n, _SKIP_NONE, wire.ACTUATOR_OFFSETS, controls, mode_flags, self.w_max,
+                                 self._exchange_commands, x, k, air, steps, bounds, c, values, time_usec,
+                                 _SENSOR_LAYOUT, _ODOMETRY_LAYOUT, self.mav.seq, SYSTEM_ID, COMPONENT_ID, out,
+                                 result):
+            return None
+        taken, code, on_ground, frame_bytes, nonfinite = result.tolist()
+        self.commands = self._exchange_commands.tolist()
+        plant.took_steps(taken, code, on_ground)
+        self.step_index += taken
+        if code:  # the plant stopped part-way: put back, the rest of the interval, its step
+            self._plant_stopped(plant.status)
+            self._advance(steps - taken)
+            return nonfinite, self.step_bytes()
+        return nonfinite, self._with_state(out[:frame_bytes].tobytes())
+
+    def _with_state(self, out: bytes) -> bytes:
+        """A step's HIL_SENSOR and ODOMETRY ``out`` (sequence numbers ``seq``, ``seq + 1``),
+        HIL_STATE_QUATERNION after them at a state step; the link's count moved on."""
         t = self.time_usec
         mav = self.mav  # its seq counts the frames of this link
-        seq = mav.seq
-        out = self.sensors.frames(t, seq, SYSTEM_ID, COMPONENT_ID)
-        seq += 2
+        seq = mav.seq + 2
         if self.step_index % self.state_divider == 0:
             plant = self.plant
             wind = plant.wind.velocity_m_s(plant.t_s)
@@ -410,6 +453,7 @@ class SimServer:
         self._read_view = memoryview(self._read_buf)
         self._controls = np.zeros(4)  # and what it decodes
         self._mode_flags = np.zeros(2, dtype=np.uint64)
+        self.compiled_exchange = True  # off: every exchange stage by stage (for tests)
 
     # connection events
 
@@ -463,12 +507,26 @@ class SimServer:
     def on_data(self, link: _Link, data: bytes) -> None:
         """Bytes from the autopilot. A read that is one HIL_ACTUATOR_CONTROLS and nothing else
         (every lockstep answer) is decoded by one compiled call (:func:`wire.actuator_controls`),
-        anything else by the frame reader, with the same effect (tests/test_sim_bridge.py)."""
+        anything else by the frame reader, with the same effect (tests/test_sim_bridge.py).
+        The answer that completes a lockstep step, when nothing else is due (no pacing),
+        runs the whole exchange in one compiled call (:meth:`Simulator.lockstep_exchange`),
+        unless ``compiled_exchange`` is off (tests/test_lockstep.py holds the two equal)."""
         if link is not self.link:
             return
         n = len(data)
         if n <= ACTUATOR_READ_MAX_BYTES and link.reader.idle:
             self._read_view[:n] = data
+            if (self.compiled_exchange and self.lockstep_active and self.answered + 1 == self.sent
+                    and self.cfg.max_speed <= 0.0 and link.transport is not None):
+                done = self.sim.lockstep_exchange(self._read_buf, n, self._controls, self._mode_flags)
+                if done is not None:
+                    nonfinite, step = done
+                    self._count_actuators(link, nonfinite, int(self._mode_flags[1]))
+                    self.last_actuator_wall_s = time.perf_counter()
+                    self.stall_warned = False
+                    link.transport.write(step)
+                    self.sent += 1
+                    return
             if wire.actuator_controls(self._read_buf, n, _SKIP_NONE, wire.ACTUATOR_OFFSETS, self._controls,
                                       self._mode_flags):
                 self._on_actuators(link, self._controls.tolist(), int(self._mode_flags[1]))
@@ -491,8 +549,12 @@ class SimServer:
 
     def _on_actuators(self, link: _Link, controls, flags: int) -> None:
         """One HIL_ACTUATOR_CONTROLS: its ``controls[0..3]`` become the rotor commands."""
+        self._count_actuators(link, self.sim.apply_controls(controls), flags)
+
+    def _count_actuators(self, link: _Link, nonfinite: int, flags: int) -> None:
+        """One HIL_ACTUATOR_CONTROLS applied (``nonfinite`` of its controls NaN or infinite)."""
         link.actuator_messages += 1
-        link.nonfinite_controls += self.sim.apply_controls(controls)
+        link.nonfinite_controls += nonfinite
         if self.answered < self.sent:
             self.answered += 1
         if not link.flags_warned and bool(flags & 1) != self.cfg.lockstep:
