@@ -21,7 +21,8 @@ import datetime as dt
 import time
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightctl.log import records
@@ -66,14 +67,22 @@ class LogWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._mcap = Writer(self._file, chunk_size=16 * 1024 * 1024, compression=CompressionType.ZSTD)
-        self._mcap.start(profile=PROFILE, library="flightctl")
-        schema_ids = {name: self._mcap.register_schema(name, "jsonschema", schema_bytes(name)) for name in SCHEMAS}
+        # Foxglove's MCAP writer (Rust): ~1.5 us a message, where mcap's pure-Python writer
+        # took ~20 us, 8 messages a lockstep exchange (the writer process was a logged
+        # flight's bound). Its own context: these channels reach this file and nothing else.
+        # One thread: the writer process must not take a second core from the flight.
+        self._context = foxglove.Context()
+        self._mcap = foxglove.open_mcap(self._file, context=self._context, writer_options=MCAPWriteOptions(
+            compression=MCAPCompression.Zstd, chunk_size=16 * 1024 * 1024, profile=PROFILE, compression_threads=0))
+        schemas = {name: foxglove.Schema(name=name, encoding="jsonschema", data=schema_bytes(name)) for name in SCHEMAS}
         self._channels = {
-            topic: self._mcap.register_channel(topic, "json", schema_ids[schema]) for topic, schema in CHANNELS.items()
+            topic: foxglove.Channel(topic, schema=schemas[schema], message_encoding="json", context=self._context)
+            for topic, schema in CHANNELS.items()
         }
+        # each channel's own log call: Channel.log's checks of what it is given, skipped (bytes, always)
+        self._log_to = {topic: channel.base.log for topic, channel in self._channels.items()}
         for name, data in (metadata or {}).items():
-            self._mcap.add_metadata(name, {k: str(v) for k, v in data.items()})
+            self._mcap.write_metadata(name, {k: str(v) for k, v in data.items()})
         self._mcap.flush()
         self._flush_ns = int(flush_interval_s * 1e9)
         self._flush_wall_s = flush_interval_s
@@ -99,7 +108,7 @@ class LogWriter:
 
     def _add(self, topic: str, t_ns: int, message: dict) -> None:
         t_ns = max(int(t_ns), 0)
-        self._mcap.add_message(self._channels[topic], log_time=t_ns, data=records.encode(message), publish_time=t_ns)
+        self._log_to[topic](records.encode(message), t_ns)
         self.counts[topic] += 1
         self.written += 1
         if t_ns > self._last_log_ns:
@@ -185,7 +194,7 @@ class LogWriter:
             final = {"written": str(self.written), "dropped": str(self.dropped_total),
                      "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat()}
             final.update(final_metadata or {})
-            self._mcap.add_metadata("flightctl.final", final)
-            self._mcap.finish()
+            self._mcap.write_metadata("flightctl.final", final)
+            self._mcap.close()
         finally:
             self._file.close()
