@@ -126,7 +126,11 @@ class FlightLog:
     # -- the hot path -------------------------------------------------------------------------------
 
     def tick(self, tick: Tick) -> None:
-        self._batch.append((TICK, flat_tick(tick)))
+        self.tick_flat(flat_tick(tick))
+
+    def tick_flat(self, flat: tuple) -> None:
+        """One tick, already flattened (:func:`~flightctl.log.records.flat_tick_of`)."""
+        self._batch.append((TICK, flat))
         self._ticks += 1
         if self._ticks >= self._ship_every or len(self._batch) >= self._max_batch:
             self.ship()

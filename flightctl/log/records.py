@@ -53,10 +53,15 @@ def flat_tick(tick: Tick) -> tuple:
     ``__getnewargs__`` call per tuple: a 10-tick batch (40 items) took 74 us to pickle with
     them and 36 us flat, here. (:mod:`marshal` would take 26 us, but it writes a numpy
     scalar, which a controller may hand back, as its raw bytes without a word.)"""
-    target, wrench = tick.target, tick.wrench
+    return flat_tick_of(*tick)
+
+
+def flat_tick_of(t_ns: int, state: VehicleState, target, wrench, *rest) -> tuple:
+    """:func:`flat_tick` of the :class:`Tick` these fields would make, without making it
+    (the daemon's every logged tick)."""
     return (
-        tick.t_ns, tuple(tick.state), _TARGET_KINDS.index(type(target)), None if target is None else tuple(target),
-        None if wrench is None else tuple(wrench), *tick[4:],
+        t_ns, tuple(state), _TARGET_KINDS.index(type(target)), None if target is None else tuple(target),
+        None if wrench is None else tuple(wrench), *rest,
     )
 
 

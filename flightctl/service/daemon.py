@@ -28,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightctl.flight import Setup, build_pipeline  # noqa: E402
 from flightctl.log.process import FlightLog  # noqa: E402
-from flightctl.log.records import Tick  # noqa: E402
+from flightctl.log.records import flat_tick_of  # noqa: E402
 from flightctl.log.writer import log_file_name  # noqa: E402
 from flightctl.service import edge, ftp  # noqa: E402
 from flightctl.service.commander import (  # noqa: E402
@@ -267,6 +267,7 @@ class Daemon:
         self.parameters = ParameterService(self)  # PARAM_* messages (flightctl.service.parameters)
         self.log: FlightLog | None = None  # opened by run()
         self._target = None  # what the last control tick flew, for the log
+        self._logged_mode: tuple = (None, "", 0)  # (mode, its name, its custom mode) as last logged
         self._wrench = None
         self._saturated = False
 
@@ -409,11 +410,16 @@ class Daemon:
             self.log.datagram(self.log_time_ns(), "out", "sim", "", data)
 
     def log_tick(self, state: VehicleState, compute_s: float, lateness_s: float) -> None:
+        """The tick just flown, into the log: a :class:`~flightctl.log.records.Tick`'s fields,
+        flattened as they are gathered (no Tick is built on this path)."""
         c = self.commander
-        self.log.tick(Tick(  # type: ignore[union-attr]
+        mode = c.mode
+        if mode is not self._logged_mode[0]:  # (an Enum member's name and custom mode are properties)
+            self._logged_mode = (mode, mode.name, mode.custom_mode)
+        _, name, custom_mode = self._logged_mode
+        self.log.tick_flat(flat_tick_of(  # type: ignore[union-attr]
             self.log_time_ns(), state, self._target, self._wrench, self.rotor_cmd, tuple(self.controls[:4]),
-            self._saturated, c.armed, c.mode.name, c.mode.custom_mode, c.landed, compute_s, lateness_s,
-            self.attitude_stats.misses,
+            self._saturated, c.armed, name, custom_mode, c.landed, compute_s, lateness_s, self.attitude_stats.misses,
         ))
 
     # -- simulator link ------------------------------------------------------------------------
