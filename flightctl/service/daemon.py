@@ -386,13 +386,21 @@ class Daemon:
             self.rotor_cmd, self._saturated = command.rotor_speed_rad_s, command.saturated
             self._wrench = self.pipeline.last_wrench
         self._target = target
-        w_max = self.airframe.max_rotor_speed_rad_s
-        for i, w in enumerate(self.rotor_cmd):
-            self.controls[i] = min(max(w / w_max, 0.0), 1.0)
-        if self.commander.changed:
-            self.commander.changed = False
+        # min(max(w / w_max, 0), 1) per rotor, as comparisons (NaN passes through, as it does
+        # through the builtins; the simulator counts it): eight builtin calls cost ~3 us
+        w_max, c = self.airframe.max_rotor_speed_rad_s, self.controls
+        w1, w2, w3, w4 = self.rotor_cmd
+        u1, u2, u3, u4 = w1 / w_max, w2 / w_max, w3 / w_max, w4 / w_max
+        c[0] = 0.0 if 0.0 > u1 else 1.0 if 1.0 < u1 else u1
+        c[1] = 0.0 if 0.0 > u2 else 1.0 if 1.0 < u2 else u2
+        c[2] = 0.0 if 0.0 > u3 else 1.0 if 1.0 < u3 else u3
+        c[3] = 0.0 if 0.0 > u4 else 1.0 if 1.0 < u4 else u4
+        commander = self.commander
+        if commander.changed:
+            commander.changed = False
             self.send_heartbeat()
-        self.flush_events()
+        if commander.events:
+            self.flush_events()
 
     def send_actuators(self) -> None:
         writer = self._sim_writer
