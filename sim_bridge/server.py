@@ -155,7 +155,8 @@ class Simulator:
         self.w_max = cfg.airframe.max_rotor_speed_rad_s
         self.step_index = 0
         self.commands = [0.0] * ROTORS
-        self._exchange_commands = np.zeros(ROTORS)  # lockstep.exchange's rotor commands,
+        self._received_controls = np.zeros(ROTORS)  # apply_controls' controls, as an array
+        self._exchange_commands = np.zeros(ROTORS)  # the rotor commands lockstep's kernels write,
         self._exchange_result = np.zeros(lockstep.RESULT_SIZE, dtype=np.int64)  # results and frames:
         self._exchange_out = np.zeros(2 * (wire.HEADER_LEN + wire.CRC_LEN) + wire.HIL_SENSOR.payload_len
                                       + wire.ODOMETRY.payload_len, dtype=np.uint8)
@@ -179,20 +180,15 @@ class Simulator:
         self.commands = [0.0] * ROTORS
 
     def apply_controls(self, controls: Sequence[float]) -> int:
-        """HIL_ACTUATOR_CONTROLS ``controls[0..3]`` (normalised speed) -> rotor speed commands.
+        """HIL_ACTUATOR_CONTROLS ``controls[0..3]`` (normalised speed) -> rotor speed commands
+        (:func:`sim_bridge.lockstep.rotor_commands`, as a compiled exchange applies them).
 
         Returns how many were NaN or infinite (those command 0).
         """
-        w_max = self.w_max
-        commands = self.commands
-        nonfinite = 0
-        for i in range(ROTORS):
-            u = controls[i]
-            if not math.isfinite(u):
-                nonfinite += 1
-                commands[i] = 0.0
-            else:
-                commands[i] = 0.0 if u <= 0.0 else w_max if u >= 1.0 else u * w_max
+        received = self._received_controls
+        received[:] = controls[:ROTORS]
+        nonfinite = lockstep.rotor_commands(received, self.w_max, self._exchange_commands)
+        self.commands = self._exchange_commands.tolist()
         return nonfinite
 
     def advance(self) -> None:

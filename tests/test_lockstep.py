@@ -120,3 +120,17 @@ def test_the_compiled_exchange_is_the_stages_one_by_one(case):
     else:
         assert 1000 < sum(fused) < len(fused)  # mostly compiled; a read of two frames: the stages
     asyncio.get_event_loop().close()
+
+
+def test_rotor_commands_clip_and_count_the_non_finite():
+    """HIL_ACTUATOR_CONTROLS' normalised speeds -> rad/s: clipped to [0, 1] of the maximum,
+    a NaN or infinite control commands 0 and is counted (both paths use this one function)."""
+    import numpy as np
+
+    from sim_bridge.lockstep import rotor_commands
+
+    commands = np.full(4, 7.0)
+    assert rotor_commands(np.array([-0.2, 0.5, 1.7, math.nan]), 2500.0, commands) == 1
+    assert commands.tolist() == [0.0, 1250.0, 2500.0, 0.0]
+    assert rotor_commands(np.array([math.inf, -math.inf, 1.0, 0.0]), 2500.0, commands) == 2
+    assert commands.tolist() == [0.0, 0.0, 2500.0, 0.0]
