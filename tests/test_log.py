@@ -409,3 +409,29 @@ def test_a_log_file_that_cannot_be_created_is_a_clear_error_at_start(tmp_path):
         FlightLog(tmp_path / "taken.mcap")
     log = FlightLog(tmp_path / "fine.mcap")
     assert log.close()["written"] >= 1
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_file_that_cannot_be_written_is_an_os_error_naming_the_cause():
+    """The MCAP writer (foxglove-sdk) reports a failed write as FoxgloveError; the log writer
+    raises it as OSError, which the writer process sends back to the daemon by name."""
+    with pytest.raises(OSError, match="No space left on device|writing the MCAP file failed"):
+        LogWriter("/dev/full", {"flightctl": {"time_base": "sim"}})
+
+
+def test_a_footer_without_the_writers_final_metadata_is_not_complete(tmp_path):
+    """A writer process that dies on an error can still get a footer written as the MCAP
+    library is torn down; without flightctl.final (close() writes it) the file is not
+    reported as closed properly."""
+    path = tmp_path / "torn.mcap"
+    writer = LogWriter(path, {"flightctl": {"time_base": "sim"}})
+    writer.write(("text", 1_000_000, 6, "hello", False, "flightctl"))
+    writer._mcap.close()  # what the library's teardown does
+    writer._file.close()
+    contents = read_log(path)
+    assert not contents.complete and "flightctl.final" not in contents.metadata
+    assert [m["message"] for _, m in contents.messages["/log"]] == ["hello"]
+    closed = tmp_path / "closed.mcap"
+    writer = LogWriter(closed, {"flightctl": {"time_base": "sim"}})
+    writer.close()
+    assert read_log(closed).complete

@@ -39,7 +39,7 @@ class LogContents:
     messages: dict[str, list[tuple[int, dict]]] = field(default_factory=lambda: collections.defaultdict(list))
     start_ns: int | None = None
     end_ns: int | None = None
-    complete: bool = False  # the footer was reached: the file was closed properly
+    complete: bool = False  # the footer was reached after the writer's final metadata: closed properly
     problem: str | None = None  # why reading stopped early
 
     @property
@@ -99,7 +99,10 @@ def read_log(path: str | Path, topics: tuple[str, ...] = FLIGHT_TOPICS) -> LogCo
             elif isinstance(record, Metadata):
                 contents.metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Footer):
-                contents.complete = True
+                # closed by the writer's close(), which writes its final metadata first (a
+                # writer process that died on an error may still get a footer from the MCAP
+                # library as it is torn down: without flightctl.final it is not complete)
+                contents.complete = "flightctl.final" in contents.metadata
     for channel in channels.values():
         contents.schemas[channel.topic] = schema_names.get(channel.schema_id, "")
     return contents

@@ -17,6 +17,7 @@ Items (built by the daemon's hot path, see :class:`flightctl.log.process.FlightL
 from __future__ import annotations
 
 import collections
+import contextlib
 import datetime as dt
 import time
 from pathlib import Path
@@ -33,6 +34,17 @@ PROFILE = ""  # no ROS profile: plain JSON channels
 TICK, DATAGRAM, TEXT = "tick", "mavlink", "text"
 STREAM_PEERS = frozenset({"sim"})  # links over TCP (the simulator's); the others are UDP datagrams
 KINDS = (TICK, DATAGRAM, TEXT)
+
+
+@contextlib.contextmanager
+def _mcap_io():
+    """The MCAP writer's I/O failure (FoxgloveError, a RuntimeError, from whichever call
+    reached the file) raised as the OSError a file write raises, which the writer process
+    reports to the daemon by name."""
+    try:
+        yield
+    except RuntimeError as exc:
+        raise OSError(f"writing the MCAP file failed: {exc}") from exc
 
 
 def log_file_name(started: dt.datetime | None = None) -> str:
@@ -72,18 +84,11 @@ class LogWriter:
         # flight's bound). Its own context: these channels reach this file and nothing else.
         # One thread: the writer process must not take a second core from the flight.
         self._context = foxglove.Context()
-        self._mcap = foxglove.open_mcap(self._file, context=self._context, writer_options=MCAPWriteOptions(
-            compression=MCAPCompression.Zstd, chunk_size=16 * 1024 * 1024, profile=PROFILE, compression_threads=0))
-        schemas = {name: foxglove.Schema(name=name, encoding="jsonschema", data=schema_bytes(name)) for name in SCHEMAS}
-        self._channels = {
-            topic: foxglove.Channel(topic, schema=schemas[schema], message_encoding="json", context=self._context)
-            for topic, schema in CHANNELS.items()
-        }
-        # each channel's own log call: Channel.log's checks of what it is given, skipped (bytes, always)
-        self._log_to = {topic: channel.base.log for topic, channel in self._channels.items()}
-        for name, data in (metadata or {}).items():
-            self._mcap.write_metadata(name, {k: str(v) for k, v in data.items()})
-        self._mcap.flush()
+        try:
+            self._open_mcap(metadata)
+        except OSError:
+            self._file.close()
+            raise
         self._flush_ns = int(flush_interval_s * 1e9)
         self._flush_wall_s = flush_interval_s
         self._pose_every = max(int(pose_every), 1)
@@ -101,6 +106,21 @@ class LogWriter:
         self._last_log_ns = 0
         self._last_flush_ns = 0
         self._last_flush_wall = time.monotonic()
+
+    def _open_mcap(self, metadata: dict[str, dict[str, str]] | None) -> None:
+        with _mcap_io():
+            self._mcap = foxglove.open_mcap(self._file, context=self._context, writer_options=MCAPWriteOptions(
+                compression=MCAPCompression.Zstd, chunk_size=16 * 1024 * 1024, profile=PROFILE, compression_threads=0))
+            schemas = {name: foxglove.Schema(name=name, encoding="jsonschema", data=schema_bytes(name)) for name in SCHEMAS}
+            self._channels = {
+                topic: foxglove.Channel(topic, schema=schemas[schema], message_encoding="json", context=self._context)
+                for topic, schema in CHANNELS.items()
+            }
+            # each channel's own log call: Channel.log's checks of what it is given, skipped (bytes, always)
+            self._log_to = {topic: channel.base.log for topic, channel in self._channels.items()}
+            for name, data in (metadata or {}).items():
+                self._mcap.write_metadata(name, {k: str(v) for k, v in data.items()})
+            self._mcap.flush()
 
     @property
     def dropped_total(self) -> int:
@@ -176,7 +196,8 @@ class LogWriter:
         if self._write_delay_s > 0.0:
             time.sleep(self._write_delay_s)  # an emulated slow disk
         self._add("/log/stats", self._last_log_ns, self._stats_message())
-        self._mcap.flush()
+        with _mcap_io():
+            self._mcap.flush()
         self._last_flush_ns = self._last_log_ns
         self._last_flush_wall = time.monotonic()
 
@@ -194,7 +215,8 @@ class LogWriter:
             final = {"written": str(self.written), "dropped": str(self.dropped_total),
                      "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat()}
             final.update(final_metadata or {})
-            self._mcap.write_metadata("flightctl.final", final)
-            self._mcap.close()
+            with _mcap_io():
+                self._mcap.write_metadata("flightctl.final", final)
+                self._mcap.close()
         finally:
             self._file.close()
