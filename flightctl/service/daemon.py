@@ -811,7 +811,8 @@ class Daemon:
                     int(vx * 100), int(vy * 100), int(vz * 100), hdg)
         if mid == 36:  # SERVO_OUTPUT_RAW: the eight first outputs in PWM us (900 disarmed)
             armed = self.commander.armed
-            pwm = [int(1000 + 1000 * u) if armed else 900 for u in self.controls[:8]]
+            # (a NaN command is a stopped motor at the simulator: PWM 1000, not a ValueError here)
+            pwm = [(int(1000 + 1000 * u) if u == u else 1000) if armed else 900 for u in self.controls[:8]]
             return (self.boot_us & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0, 0, 0, 0, 0)
         raise KeyError(mid)
 

@@ -44,6 +44,8 @@ class LoopStats:
     partition (the same order statistics)."""
 
     def __init__(self, name: str, period_s: float, window: int = 5000) -> None:
+        if window < 1:
+            raise ValueError(f"a loop statistics window holds at least one tick (got {window})")
         self.name = name
         self.period_s = period_s
         self.ticks = 0
