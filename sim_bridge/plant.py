@@ -492,7 +492,7 @@ class Quadrotor:
         states and statuses as ``n`` calls of :meth:`step`, to the bit (tests/test_plant.py);
         compiled in one call (:func:`run_steps`) unless the air moves (drag against a wind,
         which is evaluated per stage in Python)."""
-        if self.status is not _RUNNING or self._air_moves:
+        if not self.steps_compiled:
             for i in range(n):
                 if self.step(rotor_speed_cmd_rad_s) is not _RUNNING:
                     return self.status, i + 1
