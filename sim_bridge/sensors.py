@@ -246,13 +246,14 @@ class SensorStep:
                              + wire.ODOMETRY.payload_len, dtype=np.uint8)
 
     @property
-    def sensor_frames_arguments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """:func:`sensor_frames`' arrays (state, plant constants, constants, values) for a caller
-        that packs a step itself (sim_bridge.lockstep), or None where :meth:`frames` has Python
-        to run first (noise draws, wind)."""
+    def sensor_frames_arguments(self) -> tuple[np.ndarray, ...] | None:
+        """:func:`sensor_frames`' arrays (state, plant constants, constants, values, the two
+        layouts, the frames' buffer) for a caller that packs a step itself
+        (sim_bridge.lockstep), or None where :meth:`frames` has Python to run first (noise
+        draws, wind)."""
         if self.noise is not None or not self._still_air:
             return None
-        return self._x, self._k, self.constants, self.values
+        return self._x, self._k, self.constants, self.values, _SENSOR_LAYOUT, _ODOMETRY_LAYOUT, self._out
 
     def frames(self, time_usec: int, seq: int, sysid: int, compid: int) -> bytes:
         """The two frames at the plant's current state, sequence numbers ``seq`` and ``seq + 1``."""

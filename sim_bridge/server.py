@@ -81,7 +81,6 @@ SYSTEM_ID, COMPONENT_ID = 1, 51  # PX4 SITL: the simulator speaks as 1/51
 #: The largest autopilot read the compiled actuator path takes (one frame is at most 93 bytes).
 ACTUATOR_READ_MAX_BYTES = 256
 _SKIP_NONE = np.zeros(1, dtype=np.bool_)  # wire.actuator_controls: no other frame may share the read
-_SENSOR_LAYOUT, _ODOMETRY_LAYOUT = wire.HIL_SENSOR.layout, wire.ODOMETRY.layout  # for lockstep.exchange
 #: The highest home altitude (m AMSL): the barometer's ISA formula is the troposphere's (to 11 km).
 HOME_ALT_MAX_M = 11000.0
 MSG_HEARTBEAT = 0
@@ -157,9 +156,7 @@ class Simulator:
         self.commands = [0.0] * ROTORS
         self._received_controls = np.zeros(ROTORS)  # apply_controls' controls, as an array
         self._exchange_commands = np.zeros(ROTORS)  # the rotor commands lockstep's kernels write,
-        self._exchange_result = np.zeros(lockstep.RESULT_SIZE, dtype=np.int64)  # results and frames:
-        self._exchange_out = np.zeros(2 * (wire.HEADER_LEN + wire.CRC_LEN) + wire.HIL_SENSOR.payload_len
-                                      + wire.ODOMETRY.payload_len, dtype=np.uint8)
+        self._exchange_result = np.zeros(lockstep.RESULT_SIZE, dtype=np.int64)  # and lockstep.exchange's results
         self.plant_exits = 0
         self._log = log
         self._attitude0 = quat_from_euler(0.0, 0.0, cfg.initial_yaw_rad)
@@ -167,7 +164,11 @@ class Simulator:
 
     @property
     def time_usec(self) -> int:
-        return self.step_index * 1_000_000 // self.rate_hz
+        return self._time_usec_at(self.step_index)
+
+    def _time_usec_at(self, step_index: int) -> int:
+        """The sim time (us) of physics step ``step_index``: exact, an integer step clock."""
+        return step_index * 1_000_000 // self.rate_hz
 
     def _place(self, position_m: Vec3) -> None:
         """Reset the vehicle at rest: rotors stopped on the floor, at hover speed in the air."""
@@ -239,14 +240,14 @@ class Simulator:
         plant, sensors = self.plant, self.sensors.sensor_frames_arguments
         if sensors is None or not plant.steps_compiled:
             return None
-        x, k, c, values = sensors
+        x, k, c, values, sensor_layout, odometry_layout, out = sensors
         _, _, air, bounds = plant.run_steps_arrays
         steps = self.sensor_divider - self.step_index % self.sensor_divider
-        time_usec = (self.step_index + steps) * 1_000_000 // self.rate_hz
-        result, out = self._exchange_result, self._exchange_out
+        time_usec = self._time_usec_at(self.step_index + steps)
+        result = self._exchange_result
         if not lockstep.exchange(buf, n, _SKIP_NONE, wire.ACTUATOR_OFFSETS, controls, mode_flags, self.w_max,
                                  self._exchange_commands, x, k, air, steps, bounds, c, values, time_usec,
-                                 _SENSOR_LAYOUT, _ODOMETRY_LAYOUT, self.mav.seq, SYSTEM_ID, COMPONENT_ID, out,
+                                 sensor_layout, odometry_layout, self.mav.seq, SYSTEM_ID, COMPONENT_ID, out,
                                  result):
             return None
         taken, code, on_ground, frame_bytes, nonfinite = result.tolist()
