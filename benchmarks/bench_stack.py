@@ -25,7 +25,10 @@ import json
 import time
 from pathlib import Path
 
+from _roundtrip import round_trip_us  # noqa: E402
 from _timing import run_child  # noqa: E402
+
+from sim_bridge.eventloop import loop_name  # noqa: E402
 
 TARGET_X = 20.0
 
@@ -92,12 +95,14 @@ def main() -> None:
         return
     trees = [("now", None)] + ([("baseline", str(Path(args.baseline).resolve()))] if args.baseline else [])
     rows = []
+    round_trips = [round_trip_us()]
     for _ in range(args.rounds):
         for controller in args.controllers:
             for log in (True, False):
                 for tree, cwd in trees:
                     r = child({"controller": controller, "sim_s": args.sim_s, "log": log}, cwd)
                     rows.append((controller, "on" if log else "off", tree, r))
+    round_trips.append(round_trip_us())
     print(f"Lockstep over MAVLink, 1 kHz physics, 500 Hz sensors and attitude loop, {args.sim_s:g} s simulated "
           f"per flight (target >= {TARGET_X:g}x real time)")
     print("| controller | log | code | real-time factor | CPU ms per simulated s: sim / daemon / writer / client "
@@ -111,7 +116,10 @@ def main() -> None:
         serial = 1000.0 / (c["sim"] + c["daemon"])
         print(f"| {controller} | {log} | {tree} | {r['x']:.1f}x | {c['sim']:.0f} / {c['daemon']:.0f} / "
               f"{c.get('writer', 0.0):.0f} / {c['client']:.0f} | {serial:.1f}x | {r['load']:.1f} |")
-    print("\nserial bound: the real-time factor if the simulator and the daemon (which take turns in lockstep) "
+    print(f"\nThe machine at the time: a bare MAVLink round trip over loopback (pymavlink at both ends, "
+          f"{loop_name()}) took {round_trips[0]:.0f} us before the flights and {round_trips[1]:.0f} us after "
+          "(issue 3 measured 42-62 us under uvloop, 54-80 us without). 20x is 100 us an exchange.")
+    print("serial bound: the real-time factor if the simulator and the daemon (which take turns in lockstep) "
           "had a core to themselves and nothing else cost time.")
 
 
