@@ -5,8 +5,11 @@ Run: python benchmarks/bench_setpoint_latency.py   (about 40 s)
 For each controller, in real time (wall clock, the daemon's log stamps are wall time) and in
 lockstep (log stamps are vehicle time, so the figure is in ticks), the bundled client flies
 STEPS position steps of 0.3 m in offboard; the flight log then gives, per step, the time from
-the datagram's arrival to the HIL_ACTUATOR_CONTROLS of the tick that answered it
-(:func:`flightctl.log.reader.setpoint_response_latencies_s`).
+the datagram's arrival to the HIL_ACTUATOR_CONTROLS of the tick that answered it, and
+whether that was the first tick after its arrival (:func:`flightctl.log.reader.setpoint_responses`).
+The client answers each LOCAL_POSITION_NED, which the daemon sends just after a tick's
+motor commands, so its setpoints arrive just after a tick: the worst phase, about one whole
+period before the next tick, which in real time then comes as late as the loop runs late.
 """
 
 from __future__ import annotations
@@ -22,13 +25,13 @@ from pathlib import Path
 
 from flightctl.client import Client
 from flightctl.launch import Ports, start_processes
-from flightctl.log.reader import read_log, setpoint_response_latencies_s
+from flightctl.log.reader import SetpointResponse, read_log, setpoint_responses
 
 STEPS = 20
 ATTITUDE_PERIOD_S = 0.002
 
 
-def fly_steps(controller: str, lockstep: bool, log_dir: str) -> list[float]:
+def fly_steps(controller: str, lockstep: bool, log_dir: str) -> list[SetpointResponse]:
     ports = Ports.free()
     api = Client(ports.api_remote)
     serve_args = ("--log-dir", log_dir) + (() if lockstep else ("--no-lockstep",))
@@ -53,23 +56,26 @@ def fly_steps(controller: str, lockstep: bool, log_dir: str) -> list[float]:
         procs.stop()
         api.close()
     (path,) = Path(log_dir).glob("*.mcap")
-    return setpoint_response_latencies_s(read_log(path, topics=("/mavlink", "/setpoint", "/control")))
+    return setpoint_responses(read_log(path, topics=("/mavlink", "/setpoint", "/control")))
 
 
 def main() -> None:
     for lockstep in (False, True):
         for controller in ("pd", "lqr"):
             with tempfile.TemporaryDirectory() as d:
-                lat = sorted(fly_steps(controller, lockstep, d))
-            if not lat:
+                responses = fly_steps(controller, lockstep, d)
+            if not responses:
                 print(f"{controller}: no step answered")
                 continue
+            lat = sorted(r.latency_s for r in responses)
+            next_tick = sum(r.ticks_passed == 0 for r in responses)
             p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
             within = sum(v <= ATTITUDE_PERIOD_S + 1e-5 for v in lat)
             mode = "lockstep (vehicle time)" if lockstep else "real time (wall)"
             print(f"{controller:4s} {mode:24s}: setpoint to motors median {statistics.median(lat) * 1e3:.2f} ms, "
                   f"p99 {p99 * 1e3:.2f} ms, max {lat[-1] * 1e3:.2f} ms; {within}/{len(lat)} within one "
-                  f"attitude period (target {ATTITUDE_PERIOD_S * 1e3:.0f} ms)")
+                  f"attitude period (target {ATTITUDE_PERIOD_S * 1e3:.0f} ms), {next_tick}/{len(lat)} by the first tick "
+                  "after its arrival")
 
 
 if __name__ == "__main__":

@@ -283,7 +283,7 @@ def test_a_setpoint_reaches_the_motor_commands_within_one_attitude_period(contro
     a step setpoint's arrival to the actuator message of the first tick that flew it and
     answered it with a torque jump. pd's position loop runs at 100 Hz, so without re-running
     it on a new setpoint 4 steps in 5 would wait 2-8 ms; lqr runs whole every tick."""
-    from flightctl.log.reader import read_log, setpoint_response_latencies_s
+    from flightctl.log.reader import read_log, setpoint_responses
 
     s = start_stack(controller, serve_args=("--log-dir", str(tmp_path)))
     try:
@@ -297,9 +297,11 @@ def test_a_setpoint_reaches_the_motor_commands_within_one_attitude_period(contro
     finally:
         s.stop()
     (path,) = tmp_path.glob("*.mcap")
-    latencies = setpoint_response_latencies_s(read_log(path, topics=("/mavlink", "/setpoint", "/control")))
-    assert len(latencies) == 8
+    responses = setpoint_responses(read_log(path, topics=("/mavlink", "/setpoint", "/control")))
+    assert len(responses) == 8
+    latencies = [r.latency_s for r in responses]
     assert max(latencies) < 0.002 + 1e-5, latencies  # one 500 Hz attitude period (log stamps are whole us)
+    assert [r.ticks_passed for r in responses] == [0] * 8  # each answered by the first tick after it
 
 
 @pytest.mark.parametrize("controller", [

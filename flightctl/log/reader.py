@@ -13,6 +13,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from mcap.exceptions import EndOfFile
@@ -154,13 +155,25 @@ def flight_arrays(contents: LogContents) -> FlightArrays:
     return FlightArrays(meta.get("controller", "?"), "log", t_s, pos, vel, ref_p, ref_v, rotors)
 
 
+class SetpointResponse(NamedTuple):
+    latency_s: float  #: from the setpoint's arrival to the answering tick's HIL_ACTUATOR_CONTROLS
+    ticks_passed: int  #: control ticks logged between the two (0: the first tick logged after it answered)
+
+
 def setpoint_response_latencies_s(contents: LogContents, min_step_m: float = 0.05, window_s: float = 0.02) -> list[float]:
+    """:func:`setpoint_responses`' latencies."""
+    return [r.latency_s for r in setpoint_responses(contents, min_step_m, window_s)]
+
+
+def setpoint_responses(contents: LogContents, min_step_m: float = 0.05, window_s: float = 0.02) -> list[SetpointResponse]:
     """For each position setpoint step received (a SET_POSITION_TARGET_LOCAL_NED whose position
     moved by at least ``min_step_m`` from the previous one's), the log time from its arrival to
     the HIL_ACTUATOR_CONTROLS of the tick that answered it: the first tick flying the new
     setpoint whose torque jump is at least half the largest jump within ``window_s`` of the
-    arrival (a step answers with one big jump when the loop that sees it runs). A step that was
-    never flown is left out. Needs ``/mavlink``, ``/setpoint`` and ``/control``."""
+    arrival (a step answers with one big jump when the loop that sees it runs); and how many
+    control ticks were logged between the two, so that a real-time tick that answered late
+    (a wall-clock latency above one period) is told from a tick that let it pass. A step
+    that was never flown is left out. Needs ``/mavlink``, ``/setpoint`` and ``/control``."""
     mavlink = contents.messages.get("/mavlink", [])
     setpoints = contents.messages.get("/setpoint", [])
     controls = contents.messages.get("/control", [])
@@ -193,7 +206,7 @@ def setpoint_response_latencies_s(contents: LogContents, min_step_m: float = 0.0
         # tick is logged after it sends; in lockstep both carry the tick's vehicle time)
         a = int(np.searchsorted(actuators, ticks[k], side="right")) - 1
         if a >= 0 and actuators[a] >= t_rx:
-            latencies.append((actuators[a] - t_rx) * 1e-9)
+            latencies.append(SetpointResponse((actuators[a] - t_rx) * 1e-9, k - first))
     return latencies
 
 
