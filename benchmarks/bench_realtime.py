@@ -14,8 +14,11 @@ statistics (its exit line) and its CPU time over the hover from /proc:
 
 Then the precise ticker alone (an empty tick, no simulator), at the normal priority and at
 SCHED_FIFO, and a bare sleep loop with no event loop: what the machine itself allows, apart
-from our code. Other people's jobs share this machine: the load average is printed with
-every figure, and figures are only comparable within one run.
+from our code. Last, where it is installed (Debian's rt-tests), the C cyclictest at 500 Hz,
+the machine reference issue 3 gives beside its target (p99 about 230 us when the issue was
+written): the machine's scheduling latency moves from hour to hour. Other people's jobs
+share this machine: the load average is printed with every figure, and figures are only
+comparable within one run.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ import argparse
 import asyncio
 import json
 import re
+import shutil
+import subprocess
 import time
 from pathlib import Path
 
@@ -124,6 +129,33 @@ def ticker_alone(seconds: float, fifo: int, bare: bool) -> dict:
             "miss_pct": misses / (len(late) + misses) * 100, "cpu_pct": cpu, "load": (load0 + os.getloadavg()[0]) / 2}
 
 
+def cyclictest(seconds: float, fifo: int) -> dict | None:
+    """cyclictest's wake-up latency at 500 Hz (one thread, clock_nanosleep; SCHED_FIFO ``fifo``
+    if not 0) from its histogram, as :func:`row` prints it; None where it is not installed."""
+    if shutil.which("cyclictest") is None:
+        return None
+    loops = max(int(seconds * 500), 100)
+    args = ["cyclictest", "-t1", "-i", "2000", "-l", str(loops), "-q", "-h", "10000"] + (["-p", str(fifo)] if fifo else [])
+    load0 = os.getloadavg()[0]
+    out = subprocess.run(args, capture_output=True, text=True, timeout=seconds * 3 + 60)
+    hist = [(int(line.split()[0]), int(line.split()[1])) for line in out.stdout.splitlines() if line[:1].isdigit()]
+    total = sum(n for _, n in hist)
+    if out.returncode != 0 or not total:
+        return {"error": (out.stderr.strip().splitlines() or ["cyclictest failed"])[-1][:200]}
+
+    def pct(q: float) -> float:
+        seen = 0
+        for us, n in hist:
+            seen += n
+            if seen >= q * total:
+                return float(us)
+        return float(hist[-1][0])
+
+    max_us = float(max(us for us, n in hist if n))
+    return {"p50_us": pct(0.5), "p99_us": pct(0.99), "max_us": max_us, "missed": 0,
+            "miss_pct": float("nan"), "cpu_pct": float("nan"), "load": (load0 + os.getloadavg()[0]) / 2}
+
+
 def child(config: dict, cwd: str | None) -> dict:
     return run_child(__file__, config, cwd, timeout_s=600)
 
@@ -131,8 +163,11 @@ def child(config: dict, cwd: str | None) -> dict:
 def row(name: str, r: dict) -> str:
     if "error" in r:
         return f"| {name} | {r['error']} |||||"
-    return (f"| {name} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | {r['miss_pct']:.2f} | "
-            f"{r['cpu_pct']:.1f} | {r['load']:.1f} |")
+    def opt(value: float, spec: str) -> str:  # cyclictest reports neither misses nor its CPU
+        return "-" if value != value else format(value, spec)
+
+    return (f"| {name} | {r['p50_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | {opt(r['miss_pct'], '.2f')} | "
+            f"{opt(r['cpu_pct'], '.1f')} | {r['load']:.1f} |")
 
 
 def main() -> None:
@@ -175,6 +210,9 @@ def main() -> None:
                              ("bare time.sleep loop, normal priority", 0, True),
                              ("bare time.sleep loop, SCHED_FIFO 10", 10, True)):
         print(row(name, child({"kind": "ticker", "seconds": args.ticker_s, "fifo": fifo, "bare": bare}, None)))
+    for name, fifo in (("C cyclictest, normal priority", 0), ("C cyclictest, SCHED_FIFO 10", 10)):
+        r = cyclictest(args.ticker_s, fifo)
+        print(row(name, r) if r is not None else f"| {name} | not installed (Debian: apt install rt-tests) |||||")
 
 
 if __name__ == "__main__":

@@ -29,10 +29,12 @@ from collections.abc import Callable
 import numpy as np
 
 #: How early the timer fires before each deadline; the tick spins the rest, so this is also
-#: what the spin costs (at most 5 % of a core at 500 Hz). Measured side by side with
-#: benchmarks/bench_realtime.py (daemon, log on, loaded machine): 100 us gave lateness p99
-#: 257 us at 17.6 % CPU, 250 us 211 us at 23.2 %; the median is 1-2 us with either.
-SPIN_LEAD_S = 100e-6
+#: what the spin costs (at most 10 % of a core at 500 Hz). Measured side by side with
+#: benchmarks/bench_realtime.py (daemon, log on, idle machine whose cyclictest p99 was 400 us,
+#: three rounds): 100 us gave lateness p99 209-262 us at 9.9-10.7 % CPU, 200 us 97-153 us at
+#: 14.4-15.4 %; the ticker alone with 300 us did no better than with 200. The median is 1-2 us
+#: with any. (Two stops before, when the daemon's tick cost more, 250 us took 23 % of a core.)
+SPIN_LEAD_S = 200e-6
 
 
 class LoopStats:
