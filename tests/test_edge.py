@@ -36,6 +36,38 @@ def test_body_ned_rotates_velocity_by_heading():
     assert ref.velocity_m_s == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
 
 
+def setpoint(mask, p=(0, 0, 0), v=(0, 0, 0), a=(0, 0, 0), yaw=0.0, yaw_rate=0.0, frame=1, vehicle_yaw=0.0):
+    return edge.position_setpoint_from_message(frame, mask, p, v, a, yaw, yaw_rate, vehicle_yaw, LIMITS)
+
+
+def test_an_acceleration_only_setpoint_leaves_position_and_velocity_to_the_vehicle():
+    sp = setpoint(0b000111111 | 0xC00, p=(9, 9, 9), v=(9, 9, 9), a=(1.0, -0.5, -2.0))
+    assert sp.reference.acceleration_m_s2 == (-0.5, 1.0, 2.0)  # NED -> ENU
+    assert sp.free_position == (True, True, True) and sp.free_velocity == (True, True, True)
+    assert not sp.yaw_set and sp.reference.yaw_rate_rad_s == 0.0
+
+
+def test_horizontal_velocity_at_a_held_altitude():
+    """x and y velocity, z position (the pattern of a survey at fixed height): z holds its
+    height at zero vertical speed, x and y have no position to hold."""
+    sp = setpoint(0b111100011 | 0x400, p=(7, 7, -1.5), v=(0.5, -0.2, 9.0))
+    ref = sp.reference
+    assert ref.velocity_m_s == (-0.2, 0.5, 0.0)  # vz ignored: held altitude, so zero
+    assert ref.position_m[2] == 1.5
+    assert sp.free_position == (True, True, False) and sp.free_velocity is None
+
+
+def test_position_and_velocity_only_setpoints_leave_nothing_free():
+    assert setpoint(POS_MASK, p=(1, 2, -3)).free_position is None
+    sp = setpoint(VEL_MASK, v=(1, 0, 0))
+    assert sp.reference.position_m is None and sp.free_position is None and sp.free_velocity is None
+
+
+def test_body_ned_rotates_acceleration_by_heading():
+    sp = setpoint(0b000111111 | 0xC00, a=(1.0, 0.0, 0.0), frame=8, vehicle_yaw=math.pi / 2)  # facing north
+    assert sp.reference.acceleration_m_s2 == pytest.approx((0.0, 1.0, 0.0), abs=1e-12)
+
+
 def test_ignored_yaw_keeps_the_current_heading():
     ref = decode(POS_MASK | 0x400, p=(0, 0, -1), vehicle_yaw=0.7)
     assert ref.yaw_rad == 0.7
@@ -47,12 +79,15 @@ def test_ignored_yaw_keeps_the_current_heading():
         (dict(mask=0b111111111), "all ignored"),
         (dict(mask=POS_MASK, frame=7), "frame 7"),
         (dict(mask=POS_MASK | 0x200), "FORCE_SET"),
-        (dict(mask=0x09F8 | 0b001, p=(0, 0, -1)), "partial position"),
+        (dict(mask=0x09F8 | 0b001, p=(0, 0, -1)), "position x and y must be set"),
+        (dict(mask=0b111111011, p=(0, 0, -1)), "x and y without"),  # only z's position
+        (dict(mask=0b100100100 | 0xC00, p=(1, 2, 0)), "z without"),  # nothing on z
         (dict(mask=POS_MASK, p=(math.nan, 0, -1)), "non-finite position"),
         (dict(mask=POS_MASK, p=(math.inf, 0, -1)), "non-finite position"),
         (dict(mask=POS_MASK, p=(1e6, 0, -1)), "position magnitude"),
         (dict(mask=VEL_MASK, v=(30.0, 0, 0)), "velocity magnitude"),
-        (dict(mask=0b000111111 | 0xC00, a=(1, 0, 0)), "acceleration-only"),
+        (dict(mask=0b000111111 | 0xC00, a=(1e3, 0, 0)), "acceleration magnitude"),
+        (dict(mask=0b000111111 | 0xC00, a=(math.nan, 0, 0)), "non-finite acceleration"),
         (dict(mask=POS_MASK & ~0x400, p=(0, 0, -1), yaw=math.nan), "non-finite yaw"),
     ],
 )

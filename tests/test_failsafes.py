@@ -294,6 +294,36 @@ def test_offboard_loss_events_are_failsafes_and_ordinary_ones_are_not():
     assert [e.kind for e in c.events if e.text == "mode OFFBOARD"] == [EVENT_INFO]
 
 
+def test_a_setpoint_arriving_in_the_offboard_loss_hold_does_not_call_off_the_landing():
+    """The hold after offboard loss lands after its further timeout even if setpoints come
+    back meanwhile (they are not flown: the mode is HOLD); it was called off by any one of
+    them, so a client that came back without asking for OFFBOARD hovered for ever."""
+    c = airborne(make())
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    fly_to(c, 1.5)
+    assert c.mode is Mode.HOLD
+    c.on_state(3.0, state_at(0.0, 0.0, 1.0))
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    fly_to(c, 7.0)
+    assert c.mode is Mode.LAND
+
+
+def test_a_pilot_mode_command_takes_over_from_the_offboard_loss_hold():
+    c = airborne(make())
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    fly_to(c, 1.5)
+    c.on_state(3.0, state_at(0.0, 0.0, 1.0))
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED  # back to offboard
+    c.on_state(3.5, state_at(0.0, 0.0, 1.0))
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(4, 3))[0] == ACCEPTED  # and to hold, by hand
+    fly_to(c, 7.0)
+    assert c.mode is Mode.HOLD  # the old loss no longer lands it
+
+
 # -- the parameters -------------------------------------------------------------------------------------------
 
 

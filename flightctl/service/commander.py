@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 
 from flightctl.types import ZERO3, AttitudeTarget, Reference, VehicleState, fast_new
-from sim_bridge.rotation import Vec3, quat_to_euler
+from sim_bridge.rotation import Vec3, quat_multiply, quat_to_euler
 
 # MAV_RESULT
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
@@ -121,6 +121,10 @@ class _Setpoint:
     reference: Reference | None
     attitude: AttitudeTarget | None
     sample_s: float  # the vehicle time the setpoint describes (its stamp, or its arrival)
+    yaw_set: bool = True  # False: the reference's yaw is the vehicle's at arrival, turning at its yaw rate
+    free_position: tuple[bool, bool, bool] | None = None  # axes flown from the vehicle's own position
+    free_velocity: tuple[bool, bool, bool] | None = None  # ... and velocity (acceleration only)
+    rates_only: bool = False  # an attitude target of body rates: its attitude turns at them
 
 
 @dataclass
@@ -249,9 +253,11 @@ class Commander:
         else:
             return UNSUPPORTED, None
         if result[0] == ACCEPTED:
-            # The pilot has taken over from a geofence action: a new breach is handled anew.
+            # The pilot has taken over from a failsafe action: a new breach is handled anew,
+            # and an offboard-loss hold no longer lands on its own.
             self._fence_breach_s = None
             self._fence_hold = False
+            self._offboard_lost_s = None
         return result
 
     def _arm_disarm(self, p: tuple[float, ...]) -> tuple[int, str | None]:
@@ -354,8 +360,12 @@ class Commander:
 
     # -- offboard setpoints -----------------------------------------------------------------
 
-    def offboard_reference(self, reference: Reference, stamp_s: float | None = None) -> None:
-        """A position-target setpoint. ``stamp_s`` is its ``time_boot_ms`` (vehicle time).
+    def offboard_reference(self, reference: Reference, stamp_s: float | None = None, *, yaw_set: bool = True,
+                           free_position: tuple[bool, bool, bool] | None = None,
+                           free_velocity: tuple[bool, bool, bool] | None = None) -> None:
+        """A position-target setpoint. ``stamp_s`` is its ``time_boot_ms`` (vehicle time);
+        ``yaw_set``, ``free_position`` and ``free_velocity`` as in
+        :class:`~flightctl.service.edge.PositionSetpoint`.
 
         * Stamped within the extrapolation window before the vehicle clock: a trajectory
           sample at that time, so how late a client's packet lands does not matter.
@@ -385,21 +395,22 @@ class Commander:
         pending = self._pending
         if pending and pending[-1].sample_s >= sample:
             self._pending = pending = [q for q in pending if q.sample_s < sample]
-        setpoint = _Setpoint(clamped, None, sample)
+        setpoint = _Setpoint(clamped, None, sample, yaw_set, free_position, free_velocity)
         if ahead:
             pending.append(setpoint)  # in stamp order: every later one was just dropped
         else:
             self._setpoint = setpoint
             self.setpoint_changed = True
         self._setpoint_rx_s = now
-        self._offboard_lost_s = None
 
-    def offboard_attitude(self, target: AttitudeTarget) -> None:
-        self._setpoint = _Setpoint(None, target, self._now_s)
+    def offboard_attitude(self, target: AttitudeTarget, rates_only: bool = False) -> None:
+        """A SET_ATTITUDE_TARGET. ``rates_only`` (its attitude ignored): ``target``'s attitude
+        is the vehicle's at arrival, and from there it turns at the target's body rates
+        (:meth:`_turned`), so the attitude loop flies the rates rather than pull back to it."""
+        self._setpoint = _Setpoint(None, target, self._now_s, rates_only=rates_only)
         self.setpoint_changed = True
         self._pending = []
         self._setpoint_rx_s = self._now_s
-        self._offboard_lost_s = None
 
     def _promote_due(self, now_s: float) -> None:
         """The newest pending sample whose stamp the clock has reached is put in force."""
@@ -457,8 +468,13 @@ class Commander:
             if sp is None:
                 return self._hold
             if sp.reference is None:
-                return sp.attitude
-            return self._fence_clamp_reference(self._extrapolated(sp.reference, now_s - sp.sample_s))
+                return self._turned(sp.attitude, now_s - sp.sample_s) if sp.rates_only else sp.attitude
+            reference = self._extrapolated(sp.reference, now_s - sp.sample_s)
+            if reference[6]:  # yaw_rate_rad_s
+                reference = self._yaw_turned(reference, sp, now_s - sp.sample_s)
+            if sp.free_position is not None or sp.free_velocity is not None:
+                reference = self._vehicle_axes(reference, sp)
+            return self._fence_clamp_reference(reference)
         if self.landed and mode in (Mode.HOLD, Mode.POSCTL, Mode.LAND):
             return None  # armed and idle on the ground
         if mode is Mode.TAKEOFF:
@@ -489,6 +505,45 @@ class Commander:
             (ax + jx * dt, ay + jy * dt, az + jz * dt),
             *reference[3:],
         ))
+
+    def _yaw_turned(self, reference: Reference, sp: _Setpoint, age_s: float) -> Reference:
+        """The reference's yaw advanced at its yaw rate over ``age_s``: for all of it when the
+        setpoint gave a yaw rate and no yaw (a rate command, as PX4 flies it: without this the
+        yaw loop pulls back to the heading at arrival, 1 rad/s flew 0.89 rad/s at 20 Hz
+        re-sends), within ``setpoint_extrapolation_s`` when it gave both (a trajectory
+        sample, as :meth:`_extrapolated`)."""
+        if age_s <= 0.0:
+            return reference
+        dt = age_s if not sp.yaw_set else min(age_s, self.params.setpoint_extrapolation_s)
+        yaw = math.remainder(reference[5] + reference[6] * dt, math.tau)
+        return fast_new(Reference, (*reference[:5], yaw, *reference[6:]))
+
+    def _vehicle_axes(self, reference: Reference, sp: _Setpoint) -> Reference:
+        """The vehicle's own position (and velocity) on the axes the setpoint leaves free, so
+        that no controller pulls them: a velocity or acceleration command on those axes."""
+        state = self._state
+        p, v = reference[0], reference[1]
+        fp, fv = sp.free_position, sp.free_velocity
+        if fp is not None:
+            p = tuple(state.position_m[i] if fp[i] else p[i] for i in range(3))
+        if fv is not None:
+            v = tuple(state.velocity_m_s[i] if fv[i] else v[i] for i in range(3))
+        return fast_new(Reference, (p, v, *reference[2:]))
+
+    def _turned(self, target: AttitudeTarget, age_s: float) -> AttitudeTarget:
+        """A body-rate attitude target's attitude turned at its rates (body frame) over
+        ``age_s`` from the vehicle's attitude at arrival: the attitude loop then holds the
+        rates, where a fixed attitude would pull the vehicle back to where it was."""
+        if age_s <= 0.0:
+            return target
+        wx, wy, wz = target.body_rate_rad_s
+        rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if rate == 0.0:
+            return target
+        half = 0.5 * rate * age_s
+        k = math.sin(half) / rate
+        turned = quat_multiply(target.attitude_q, (math.cos(half), wx * k, wy * k, wz * k))
+        return target._replace(attitude_q=turned)
 
     def _vertical_path(self, target_z: float, speed_m_s: float, then: Mode) -> Reference:
         """A rest-to-rest quintic climb from where the mode began to ``target_z``."""

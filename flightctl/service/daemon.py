@@ -626,7 +626,7 @@ class Daemon:
     def on_position_target(self, link: Link, msg) -> None:
         p = self.commander.params
         try:
-            reference = edge.reference_from_position_target(
+            sp = edge.position_setpoint_from_message(
                 msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
                 (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate, self._vehicle_yaw(),
                 (p.max_position_m, p.max_speed_m_s, p.max_acceleration_m_s2),
@@ -634,7 +634,8 @@ class Daemon:
         except edge.SetpointError as exc:
             self.statustext(SEVERITY_WARNING, str(exc), link=link)
             return
-        self.commander.offboard_reference(reference, msg.time_boot_ms * 1e-3)
+        self.commander.offboard_reference(sp.reference, msg.time_boot_ms * 1e-3, yaw_set=sp.yaw_set,
+                                          free_position=sp.free_position, free_velocity=sp.free_velocity)
 
     def on_attitude_target(self, link: Link, msg) -> None:
         try:
@@ -645,7 +646,7 @@ class Daemon:
         except edge.SetpointError as exc:
             self.statustext(SEVERITY_WARNING, str(exc), link=link)
             return
-        self.commander.offboard_attitude(target)
+        self.commander.offboard_attitude(target, rates_only=bool(msg.type_mask & edge.IGNORE_ATTITUDE))
 
     # -- telemetry ---------------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ Functions take and return plain values so they can be tested without sockets.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -155,13 +156,33 @@ def sim_step_state(buf, n, skip, offsets, out, time_usec):
     return 1 if ok else -1
 
 
-def _group(values: Vec3, mask: int, bits: int, name: str) -> Vec3 | None:
-    ignored = mask & bits
-    if ignored == bits:
-        return None
-    if ignored:
-        raise SetpointError(f"setpoint refused: partial {name} mask (set all three axes or none)")
-    return (float(values[0]), float(values[1]), float(values[2]))
+def _axes(values: Vec3, mask: int, shift: int, name: str) -> tuple[float | None, float | None, float | None]:
+    """One of position / velocity / acceleration, per axis: each value, or None where its
+    type_mask bit (``shift`` + 0, 1, 2 for x, y, z) says ignore. x and y come in pairs, as
+    PX4's position controller requires (its ``_inputValid``)."""
+    ignored = [bool(mask >> (shift + i) & 1) for i in range(3)]
+    if ignored[0] != ignored[1]:
+        raise SetpointError(f"setpoint refused: {name} x and y must be set (or ignored) together")
+    return tuple(None if ignored[i] else float(values[i]) for i in range(3))  # type: ignore[return-value]
+
+
+def _world(ned: tuple[float | None, float | None, float | None]) -> Vec3:
+    """:func:`world_vector` of a per-axis NED triple, an unset axis 0.0 (in ENU, so +0.0)."""
+    n, e, d = ned
+    return (0.0 if e is None else e, 0.0 if n is None else n, 0.0 if d is None else -d)
+
+
+class PositionSetpoint(NamedTuple):
+    """A SET_POSITION_TARGET_LOCAL_NED decoded: the :class:`Reference` and what it leaves
+    to the vehicle. An axis with a velocity but no position, or only an acceleration, has
+    no position to hold (``free_position``); one with only an acceleration has no velocity
+    either (``free_velocity``). The commander puts the vehicle's own value on such an axis
+    at every tick, so that no controller pulls it anywhere (PX4 leaves them NaN)."""
+
+    reference: Reference
+    yaw_set: bool  # False: the yaw is the vehicle's at arrival (turning at the yaw rate, if set)
+    free_position: tuple[bool, bool, bool] | None = None  # world (ENU) axes; None: none
+    free_velocity: tuple[bool, bool, bool] | None = None
 
 
 def reference_from_position_target(
@@ -175,48 +196,78 @@ def reference_from_position_target(
     vehicle_yaw_enu_rad: float,
     limits: tuple[float, float, float],
 ) -> Reference:
-    """A :class:`Reference` from SET_POSITION_TARGET_LOCAL_NED fields (PX4 semantics).
+    """:func:`position_setpoint_from_message`'s reference."""
+    return position_setpoint_from_message(frame, type_mask, position, velocity, acceleration, yaw, yaw_rate,
+                                          vehicle_yaw_enu_rad, limits).reference
 
-    An ignored field is "not set". Raises :class:`SetpointError` for an unsupported frame,
-    a mask with nothing to fly, FORCE_SET, non-finite or absurd values.
+
+def position_setpoint_from_message(
+    frame: int,
+    type_mask: int,
+    position: Vec3,
+    velocity: Vec3,
+    acceleration: Vec3,
+    yaw: float,
+    yaw_rate: float,
+    vehicle_yaw_enu_rad: float,
+    limits: tuple[float, float, float],
+) -> PositionSetpoint:
+    """A :class:`PositionSetpoint` from SET_POSITION_TARGET_LOCAL_NED fields (PX4 semantics).
+
+    An ignored field is "not set", axis by axis: x and y together, z on its own (a common
+    one: horizontal velocity at a held altitude). Every axis needs a position, a velocity or
+    an acceleration. On an axis with a position, an unset velocity is zero (hold there); an
+    unset acceleration is zero feed-forward. BODY_NED rotates velocity and acceleration by
+    the vehicle's heading (position is in the local frame, as MAVLink defines it). Raises
+    :class:`SetpointError` for an unsupported frame, an axis with nothing to fly, x without
+    y, FORCE_SET, non-finite or absurd values.
     """
     if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
         raise SetpointError(f"setpoint refused: frame {frame} unsupported (use LOCAL_NED 1 or BODY_NED 8)")
     if type_mask & FORCE_SET:
         raise SetpointError("setpoint refused: force setpoints (FORCE_SET) unsupported")
-    p = _group(position, type_mask, IGNORE_POSITION, "position")
-    v = _group(velocity, type_mask, IGNORE_VELOCITY, "velocity")
-    a = _group(acceleration, type_mask, IGNORE_ACCELERATION, "acceleration")
-    if p is None and v is None and a is None:
+    p = _axes(position, type_mask, 0, "position")
+    v = _axes(velocity, type_mask, 3, "velocity")
+    a = _axes(acceleration, type_mask, 6, "acceleration")
+    unset = [p[i] is None and v[i] is None and a[i] is None for i in range(3)]
+    if all(unset):
         raise SetpointError("setpoint refused: position, velocity and acceleration all ignored")
-    if p is None and v is None:
-        raise SetpointError("setpoint refused: acceleration-only setpoints unsupported")
+    if any(unset):
+        axes = "z" if unset[2] else "x and y"
+        raise SetpointError(f"setpoint refused: {axes} without a position, velocity or acceleration")
     max_p, max_v, max_a = limits
     for name, vec, limit in (("position", p, max_p), ("velocity", v, max_v), ("acceleration", a, max_a)):
-        if vec is None:
-            continue
-        if not all(math.isfinite(c) for c in vec):
+        given = [c for c in vec if c is not None]
+        if not all(math.isfinite(c) for c in given):
             raise SetpointError(f"setpoint refused: non-finite {name}")
-        if math.sqrt(sum(c * c for c in vec)) > limit:
+        if math.sqrt(sum(c * c for c in given)) > limit:
             raise SetpointError(f"setpoint refused: {name} magnitude beyond {limit:g}")
-    if frame == FRAME_BODY_NED and v is not None:
-        # BODY_NED: velocity relative to the vehicle's heading (PX4 rotates it by yaw).
-        yaw_ned = math.pi / 2 - vehicle_yaw_enu_rad
-        c, s = math.cos(yaw_ned), math.sin(yaw_ned)
-        v = (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
     yaw_set = not type_mask & IGNORE_YAW
     rate_set = not type_mask & IGNORE_YAW_RATE
     if yaw_set and not math.isfinite(yaw):
         raise SetpointError("setpoint refused: non-finite yaw")
     if rate_set and not math.isfinite(yaw_rate):
         raise SetpointError("setpoint refused: non-finite yaw rate")
-    return Reference(
-        world_vector(p) if p is not None else None,
-        world_vector(v) if v is not None else (None if p is None else (0.0, 0.0, 0.0)),
-        world_vector(a) if a is not None else (0.0, 0.0, 0.0),
+    if frame == FRAME_BODY_NED:
+        # BODY_NED: velocity and acceleration relative to the vehicle's heading (PX4 rotates
+        # them by yaw); x and y are set together, so the pair turns whole
+        yaw_ned = math.pi / 2 - vehicle_yaw_enu_rad
+        c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+        v = (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]) if v[0] is not None else v
+        a = (c * a[0] - s * a[1], s * a[0] + c * a[1], a[2]) if a[0] is not None else a
+    # NED -> ENU swaps x and y, which are set together: the flags need no swap
+    free_p = tuple(c is None for c in p)
+    free_v = tuple(v[i] is None and p[i] is None for i in range(3))
+    velocity_only = all(free_p) and not any(free_v)  # no position to hold anywhere: none is given
+    reference = Reference(
+        None if velocity_only else _world(p),
+        _world(v),  # unset on an axis with a position: hold there; on a free one, the commander's
+        _world(a),
         yaw_rad=yaw_enu_from_ned(yaw) if yaw_set else vehicle_yaw_enu_rad,
         yaw_rate_rad_s=-yaw_rate if rate_set else 0.0,
     )
+    free_p = None if velocity_only or not any(free_p) else free_p
+    return PositionSetpoint(reference, yaw_set, free_p, free_v if any(free_v) else None)
 
 
 def attitude_target_from_message(
