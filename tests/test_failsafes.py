@@ -324,6 +324,40 @@ def test_a_pilot_mode_command_takes_over_from_the_offboard_loss_hold():
     assert c.mode is Mode.HOLD  # the old loss no longer lands it
 
 
+def test_landed_after_a_flight_disarms_in_any_mode_and_a_failsafe_says_critical():
+    """COM_DISARM_LAND applies in every mode once the vehicle has flown (PX4's land detector
+    does not ask the mode): an offboard descent to the ground disarms 2 s after touchdown.
+    It was LAND only, so a vehicle set down in OFFBOARD or HOLD stayed armed."""
+    c = airborne(make())
+    c.offboard_reference(Reference((0.0, 0.0, 0.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    assert not c.failsafe_active
+    c.on_state(0.5, state_at())  # on the ground, still
+    c.offboard_reference(Reference((0.0, 0.0, 0.0)))
+    c.target(0.5)
+    c.on_state(2.4, state_at())
+    c.offboard_reference(Reference((0.0, 0.0, 0.0)))
+    c.target(2.4)
+    assert c.armed
+    c.on_state(2.6, state_at())
+    c.offboard_reference(Reference((0.0, 0.0, 0.0)))
+    c.target(2.6)
+    assert not c.armed and c.mode is Mode.HOLD
+
+
+def test_a_failsafe_mode_is_flagged_until_a_command_takes_over():
+    c = airborne(make())
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    fly_to(c, 1.5)
+    assert c.mode is Mode.HOLD and c.failsafe_active
+    c.changed = False
+    c.on_state(2.0, state_at(0.0, 0.0, 1.0))
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    assert not c.failsafe_active and c.changed  # a heartbeat goes out at once with the new status
+
+
 # -- the parameters -------------------------------------------------------------------------------------------
 
 

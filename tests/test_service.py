@@ -180,9 +180,14 @@ def test_offboard_loss_holds_then_lands(stack):
     t_hold = api.sim_ms
     assert 950 <= t_hold - t_last <= 1300  # the 1 s timeout (client-side stamps are +-20 ms)
     api.wait("STATUSTEXT", 5.0, lambda m: "lost" in m.text)
-    api.wait("HEARTBEAT", 20.0, lambda m: m.custom_mode == LAND)
+    land = api.wait("HEARTBEAT", 20.0, lambda m: m.custom_mode == LAND)
     assert 4900 <= api.sim_ms - t_hold <= 5500
     assert hb.base_mode & 128
+    # MAV_STATE_CRITICAL (5): armed in a failsafe; a pilot's command takes over (ACTIVE, 4)
+    assert (hb.system_status, land.system_status) == (5, 5)
+    api.position_ned(0.0, 0.0, -0.5)
+    assert api.command(SET_MODE, 1, 6, 0).result == 0
+    assert api.wait("HEARTBEAT", 2.0, lambda m: m.custom_mode == OFFBOARD).system_status == 4
 
 
 def test_bad_input_changes_nothing(stack):

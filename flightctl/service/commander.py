@@ -158,6 +158,8 @@ class Commander:
     _fence_breach_s: float | None = None  # a breach being handled (no new one until a command)
     _fence_hold: bool = False  # the breach is held and lands after GF_LAND_T
     _fence_clamping: bool = False  # setpoints are being clamped (announced once)
+    #: a failsafe has taken the mode (HEARTBEAT says CRITICAL) until a command takes over, or disarm
+    failsafe_active: bool = False
 
     # -- inputs ---------------------------------------------------------------------------
 
@@ -258,6 +260,9 @@ class Commander:
             self._fence_breach_s = None
             self._fence_hold = False
             self._offboard_lost_s = None
+            if self.failsafe_active:
+                self.failsafe_active = False
+                self.changed = True  # the HEARTBEAT's system_status changes at once
         return result
 
     def _arm_disarm(self, p: tuple[float, ...]) -> tuple[int, str | None]:
@@ -292,6 +297,7 @@ class Commander:
     def disarm(self, reason: str, kind: str = EVENT_INFO, severity: int = SEVERITY_INFO) -> None:
         self.armed = False
         self.changed = True
+        self.failsafe_active = False
         self._setpoint = None
         self._pending = []
         self._setpoint_rx_s = None
@@ -586,7 +592,7 @@ class Commander:
         p = self.params
         if self.mode is Mode.OFFBOARD and not self._setpoint_fresh():
             self._offboard_lost_s = now_s
-            self.set_mode(Mode.HOLD)
+            self._failsafe_mode(Mode.HOLD)
             self._hold = self._hold_here()
             self.announce(SEVERITY_WARNING, f"offboard setpoints lost for {p.offboard_loss_timeout_s:g} s: holding",
                           EVENT_FAILSAFE)
@@ -596,7 +602,7 @@ class Commander:
             and now_s - self._offboard_lost_s >= p.offboard_loss_land_after_s
         ):
             self._offboard_lost_s = None
-            self.set_mode(Mode.LAND)
+            self._failsafe_mode(Mode.LAND)
             self.announce(SEVERITY_WARNING, f"offboard still lost after {p.offboard_loss_land_after_s:g} s: landing",
                           EVENT_FAILSAFE)
         if not self._gcs_lost and self._gcs_link_lost(now_s):
@@ -604,7 +610,8 @@ class Commander:
             action = DATALINK_LOSS_ACTIONS.get(int(p.datalink_loss_action))
             self._enter_failsafe(action, f"ground station lost for {p.datalink_loss_timeout_s:g} s")
         self._geofence(now_s)
-        if self.landed and self._landed_since_s is not None and self.mode is Mode.LAND:
+        # Landed after a flight, in any mode (as PX4's COM_DISARM_LAND), or landed in LAND.
+        if self.landed and self._landed_since_s is not None and (self._taken_off or self.mode is Mode.LAND):
             if now_s - self._landed_since_s >= p.disarm_after_land_s:
                 self.disarm("landed: auto-disarmed")
         if (
@@ -617,12 +624,19 @@ class Commander:
             self.disarm(f"no takeoff {p.disarm_preflight_s:g} s after arming: disarmed", EVENT_FAILSAFE,
                         SEVERITY_WARNING)
 
+    def _failsafe_mode(self, mode: Mode) -> None:
+        """A failsafe takes ``mode``: HEARTBEAT reports CRITICAL until a command takes over."""
+        if not self.failsafe_active:
+            self.failsafe_active = True
+            self.changed = True
+        self.set_mode(mode)
+
     def _enter_failsafe(self, mode: Mode | None, text: str, hold_at: Vec3 | None = None) -> Mode | None:
         """Take failsafe ``mode`` (``None``: warn only) unless the vehicle already does something
         more severe; announce what it does. A hold holds at ``hold_at`` (default: here)."""
         if mode is not None and _SEVERITY.get(self.mode, 0) <= _SEVERITY[mode]:
             was_holding = self.mode is Mode.HOLD
-            self.set_mode(mode)
+            self._failsafe_mode(mode)
             if mode is Mode.HOLD and (hold_at is not None or not was_holding):
                 here = self._hold_here()
                 if hold_at is not None and here is not None:
@@ -695,7 +709,7 @@ class Commander:
             self._fence_breach_s = None  # warn-only: back inside, the next breach warns again
         if self._fence_hold and self.mode is Mode.HOLD and now_s - self._fence_breach_s >= p.geofence_land_after_s:
             self._fence_hold = False
-            self.set_mode(Mode.LAND)
+            self._failsafe_mode(Mode.LAND)
             self.announce(SEVERITY_WARNING, f"geofence: held {p.geofence_land_after_s:g} s, landing", EVENT_FAILSAFE)
 
     # -- telemetry helpers -------------------------------------------------------------------

@@ -685,12 +685,20 @@ class Daemon:
             self.statustext(event.severity, event.text, failsafe=getattr(event, "kind", "") == "failsafe")
 
     def send_heartbeat(self) -> None:
+        self.broadcast(self._heartbeat)
+
+    def _heartbeat(self, m):
+        """HEARTBEAT: system_status STANDBY disarmed, ACTIVE armed, CRITICAL armed in a failsafe
+        (MAV_STATE_CRITICAL: "a non-normal flight mode (failsafe); it can still navigate")."""
         c = self.commander
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
-        status = MAV_STATE_ACTIVE if c.armed else MAV_STATE_STANDBY
-        if not c.sim_connected:
-            status = MAV_STATE_CRITICAL if c.armed else MAV_STATE_STANDBY
-        self.broadcast(lambda m: m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status))
+        if not c.armed:
+            status = MAV_STATE_STANDBY
+        elif c.failsafe_active or not c.sim_connected:
+            status = MAV_STATE_CRITICAL
+        else:
+            status = MAV_STATE_ACTIVE
+        return m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status)
 
     def telemetry(self) -> None:
         now = self.now_s
@@ -753,11 +761,6 @@ class Daemon:
         c = self.commander
         t_ms = self.time_boot_ms()
 
-        def heartbeat(m):
-            base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if c.armed else 0)
-            status = MAV_STATE_ACTIVE if c.armed else MAV_STATE_STANDBY
-            return m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status)
-
         def sys_status(m):
             health = SENSORS_PRESENT | (PREARM_CHECK if c.prearm_failure() is None else 0)
             present = SENSORS_PRESENT | PREARM_CHECK
@@ -785,7 +788,7 @@ class Daemon:
                 [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18,
             )
 
-        return {0: heartbeat, 1: sys_status, 242: home, 245: extended_sys_state, 148: autopilot_version,
+        return {0: self._heartbeat, 1: sys_status, 242: home, 245: extended_sys_state, 148: autopilot_version,
                 251: named_values}
 
     def telemetry_fields(self, mid: int) -> tuple:
