@@ -1,22 +1,42 @@
-"""Command line: ``flightctl fly`` (in-process lockstep flight) and ``flightctl serve`` (the MAVLink daemon)."""
+"""Command line: ``flightctl fly`` (in-process lockstep flight) and ``flightctl serve`` (the MAVLink daemon).
+
+Ctrl-C: ``flightctl sim`` is meant to be stopped that way (or by SIGTERM) and then exits 0,
+once the plant, the daemon and its log writer are gone; any other command it interrupts
+(``flightctl demo`` among them) exits 130 (128 + SIGINT, as a shell reports it), after
+stopping what it started, with one line on stderr and no traceback.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
 import os
-import sys
-from collections.abc import Sequence
 
-from flightctl.controllers import CONTROLLERS, SETPOINT_CONTROLLERS
-from flightctl.trajectories import PROFILES, TRAJECTORIES
-from sim_bridge.argtypes import finite_float, host_port, port, positive_float
-from sim_bridge.paramfile import ParamError
+# One BLAS thread in every flightctl process (the daemon, the log writer and compare's workers
+# inherit it): the matrices are a few rows, so a pool only adds wake-ups and contends for the
+# two cores with the plant. OpenBLAS sizes its pool when numpy (and scipy) load it, so this must
+# run before the first numpy import: the console script imports this module first, and nothing
+# below imports numpy at module level (the subcommands' modules are imported when they run).
+# A value already in the environment is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+del _var
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+
+from sim_bridge.argtypes import finite_float, host_port, port, positive_float  # noqa: E402
+from sim_bridge.paramfile import ParamError  # noqa: E402
+
+#: Exit status of a command interrupted by Ctrl-C (128 + SIGINT).
+EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from flightctl.controllers import CONTROLLERS, SETPOINT_CONTROLLERS
     from flightctl.params import DEFAULT_GAINS_PATH
+    from flightctl.trajectories import PROFILES, TRAJECTORIES
     from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH
 
     parser = argparse.ArgumentParser(prog="flightctl", description=__doc__)
@@ -127,13 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
         "sim",
         help="start the plant and the daemon in real time on PX4's SITL ports and serve until Ctrl-C",
         description="What to run before connecting QGroundControl, MAVProxy (udp:127.0.0.1:14550) or a MAVSDK "
-        "script (udpin://0.0.0.0:14540).",
+        "script (udpin://0.0.0.0:14540). Ctrl-C or SIGTERM stops the plant, the daemon and its log writer "
+        "and exits 0; 1 if one of them exited by itself.",
     )
     sim.add_argument("--controller", choices=SETPOINT_CONTROLLERS, default="pd")
 
     demo = sub.add_parser(
         "demo",
         help="fly the circle helix through the whole MAVLink path (lockstep) and draw the figures",
+        description="Start sim_bridge and flightctl serve in lockstep, fly the circle helix over MAVLink, stop "
+        "both, print the tracking error and draw the figures. Ctrl-C stops everything and exits 130.",
     )
     demo.add_argument("--controller", choices=SETPOINT_CONTROLLERS, default="lqr")
     demo.add_argument("--profile", choices=PROFILES, default="constant")
@@ -159,30 +182,59 @@ def _check_realtime_controller(controller: str, lockstep: bool) -> None:
         raise ValueError(f"{LOCKSTEP_ONLY[controller]} (flightctl serve without --no-lockstep)")
 
 
+def _say(text: str) -> None:
+    """One line on stdout in one write, so the children's echoed lines cannot split it."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
+    """Serve until Ctrl-C (SIGINT, to the process group from a terminal or to this process
+    alone) or SIGTERM, then stop the plant and the daemon (which closes its log writer) and
+    return 0; 1 if one of them exited by itself. Both are waited for before this returns,
+    however the signal came: during start-up too."""
     import signal
     import time
 
     from flightctl.launch import Ports, start_processes
 
     _check_realtime_controller(args.controller, lockstep=False)
-    procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True,
-                            serve_args=("--no-lockstep",))
-    print("flightctl sim: running in real time. Connect QGroundControl or MAVProxy to udp:127.0.0.1:14550, "
-          "MAVSDK to udpin://0.0.0.0:14540. Ctrl-C stops.", flush=True)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops it as Ctrl-C does
+    procs = None
+    status = 0
     try:
-        while procs.running() and not stop:
+        # start_processes stops what it started if it is interrupted or fails; Processes.stop
+        # holds further SIGINT/SIGTERM until the children are gone.
+        procs = start_processes(Ports(), controller=args.controller, lockstep=False, echo=True,
+                                serve_args=("--no-lockstep",))
+        _say("flightctl sim: running in real time. Connect QGroundControl or MAVProxy to udp:127.0.0.1:14550, "
+             "MAVSDK to udpin://0.0.0.0:14540. Ctrl-C stops.")
+        while procs.running():
             time.sleep(0.2)
+        for name, proc in (("sim_bridge", procs.sim), ("flightctl serve", procs.daemon)):
+            if proc.poll() is not None:
+                print(f"flightctl sim: {name} exited by itself (status {proc.returncode})", file=sys.stderr,
+                      flush=True)
+        status = 1
     except KeyboardInterrupt:
         pass
+    except RuntimeError as exc:  # a child exited before it was ready (a port in use, say)
+        print(f"flightctl sim: {exc}", file=sys.stderr, flush=True)
+        status = 1
     finally:
-        # Ctrl-C reached the children too; let them finish instead of interrupting the wait.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        procs.stop()
-    print("flightctl sim: stopped", flush=True)
-    return 0
+        if procs is not None:
+            try:
+                procs.stop()
+            except KeyboardInterrupt:  # a second Ctrl-C or SIGTERM while stopping: they are gone all the same
+                pass
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    _say("flightctl sim: stopped")
+    return status
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -270,6 +322,7 @@ def _cmd_params(args: argparse.Namespace) -> int:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from flightctl.compare import SCENARIO_NAMES, SCENARIOS, run_compare
+    from flightctl.controllers import CONTROLLERS
 
     names = args.scenarios or list(SCENARIO_NAMES)
     unknown = [n for n in names if n not in SCENARIO_NAMES]
@@ -352,6 +405,17 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit status. Ctrl-C (KeyboardInterrupt) ends any command with
+    :data:`EXIT_INTERRUPTED` and one line on stderr, after the command's own cleanup (the
+    processes ``demo`` started are stopped by then); ``sim`` treats it as its normal stop."""
+    try:
+        return _run(argv)
+    except KeyboardInterrupt:
+        print("flightctl: interrupted", file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+
+
+def _run(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -3,7 +3,9 @@
 import os
 import sys
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# One BLAS thread (see flightctl/cli.py): before numpy's first import, which sizes the pool.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 from sim_bridge.server import main  # noqa: E402
 
