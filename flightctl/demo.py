@@ -5,6 +5,9 @@ arms, takes off, goes to the helix start, streams the helix as offboard position
 velocity and acceleration setpoints (on a 50 Hz grid of sim time, each stamped with its time
 and sent 100 ms ahead of it), holds, lands and disarms. The seed 001 figures are drawn from
 the telemetry alone.
+
+Ctrl-C stops the flight, the plant, the daemon and its log writer; ``flightctl demo`` then
+exits 130 (see :mod:`flightctl.cli`).
 """
 
 from __future__ import annotations
@@ -139,6 +142,8 @@ def run_demo(controller: str = "lqr", out_dir: str | None = "out", profile: str 
     # Lockstep capped at 2x real time, so the bundled client, which lives on the wall clock,
     # keeps up with the vehicle and the flight is the same however busy the machine is.
     stack = start_stack(controller, sim_args=("--max-speed", "2"))
+    print(f"demo: sim_bridge and flightctl serve are up (lockstep); flying the circle helix with {controller} "
+          "(Ctrl-C stops)", flush=True)
     try:
         result = fly_helix(stack.api, controller, profile)
     finally:

@@ -1,17 +1,22 @@
 """Start the whole stack as real processes: ``sim_bridge`` and ``flightctl serve``.
 
 Used by ``flightctl sim`` / ``flightctl demo`` and by the tests. Processes are stopped with
-SIGTERM (SIGKILL after 5 s), so nothing is orphaned and no port stays bound.
+SIGTERM (SIGKILL after 5 s), so nothing is orphaned and no port stays bound: also when the
+launcher is interrupted (Ctrl-C, KeyboardInterrupt) while it starts them, and however often
+Ctrl-C is pressed while it stops them (SIGINT and SIGTERM are held until they are gone).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from flightctl.client import Client, free_port
@@ -45,16 +50,53 @@ class Processes:
         return self.sim.poll() is None and self.daemon.poll() is None
 
     def stop(self) -> None:
-        for proc in (self.daemon, self.sim):
+        _terminate(self.daemon, self.sim)
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM (main thread only): a Ctrl-C while the children are being
+    stopped must not leave them running. What came meanwhile is handled afterwards, as the
+    handler in force would have: KeyboardInterrupt for SIGINT, death for a default SIGTERM."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    signals = {signal.SIGINT, signal.SIGTERM}
+    caught: list[int] = []
+    previous = {}
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # no gap between the handlers
+    try:
+        for sig in signals:
+            previous[sig] = signal.signal(sig, lambda signum, frame: caught.append(signum))
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+    for sig in dict.fromkeys(caught):
+        handler = previous[sig]
+        if callable(handler):
+            handler(sig, None)
+        elif handler == signal.SIG_DFL:
+            signal.raise_signal(sig)
+
+
+def _terminate(*procs: subprocess.Popen | None) -> None:
+    """SIGTERM each process, wait for it (SIGKILL after 5 s), then read its last lines."""
+    live = [p for p in procs if p is not None]
+    with _signals_held():
+        for proc in live:
             if proc.poll() is None:
                 proc.terminate()
-        for proc in (self.daemon, self.sim):
+        for proc in live:
             try:
                 proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        for proc in (self.daemon, self.sim):  # their last lines (exit statistics, log path) are read
+        for proc in live:  # their last lines (exit statistics, log path) are read
             thread = getattr(proc, "drain_thread", None)
             if thread is not None:
                 thread.join(timeout=2.0)
@@ -135,27 +177,24 @@ def start_processes(
     sim_cmd = [sys.executable, "-m", "sim_bridge", "--port", str(ports.sim), *sim_args]
     if not lockstep:
         sim_cmd.append("--no-lockstep")
-    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     output: dict[str, list[str]] = {"sim_bridge": [], "flightctl": []}
-    try:
+    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    daemon = None
+    try:  # whatever ends the start-up early (a child's failure, Ctrl-C), nothing is left running
         # (generous: a first start after an install compiles its kernels first, 5-7 s here, twice that when slow)
         _wait_line(sim, output["sim_bridge"], "listening", 60.0, echo)
-    except Exception:
-        sim.kill()
-        raise
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "flightctl.cli", "serve", "--controller", controller,
-         "--sim", f"127.0.0.1:{ports.sim}",
-         "--api-port", str(ports.api_local), "--api-remote", f"127.0.0.1:{ports.api_remote}",
-         "--gcs-port", str(ports.gcs_local), "--gcs-remote", f"127.0.0.1:{ports.gcs_remote}", *serve_args],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-    )
-    procs = Processes(sim, daemon, ports, output)
-    try:
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "flightctl.cli", "serve", "--controller", controller,
+             "--sim", f"127.0.0.1:{ports.sim}",
+             "--api-port", str(ports.api_local), "--api-remote", f"127.0.0.1:{ports.api_remote}",
+             "--gcs-port", str(ports.gcs_local), "--gcs-remote", f"127.0.0.1:{ports.gcs_remote}", *serve_args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        )
         _wait_line(daemon, output["flightctl"], "simulator connected", 60.0, echo)
-    except Exception:
-        procs.stop()
+    except BaseException:
+        _terminate(daemon, sim)
         raise
+    procs = Processes(sim, daemon, ports, output)
     if lockstep and colocate:
         procs.cpu = colocate_lockstep(sim.pid, daemon.pid)
     return procs
@@ -182,7 +221,7 @@ def start_stack(controller: str = "pd", sim_args: tuple[str, ...] = (), serve_ar
     gcs = Client(ports.gcs_remote, sysid=255, compid=230)
     try:
         procs = start_processes(ports, controller=controller, sim_args=sim_args, serve_args=serve_args)
-    except Exception:
+    except BaseException:
         api.close()
         gcs.close()
         raise
@@ -190,7 +229,7 @@ def start_stack(controller: str = "pd", sim_args: tuple[str, ...] = (), serve_ar
     try:
         api.wait("HEARTBEAT", 20.0)
         gcs.wait("HEARTBEAT", 20.0)
-    except Exception:
+    except BaseException:
         stack.stop()
         raise
     return stack
