@@ -117,6 +117,9 @@ class Link(asyncio.DatagramProtocol):
         self.mav.robust_parsing = True
         self.transport: asyncio.DatagramTransport | None = None
         self.bad_frames = 0
+        #: this link's telemetry: message id -> [interval s, last sent s]. SET_MESSAGE_INTERVAL
+        #: changes the link it came on only (MAVLink's rule, as PX4 keeps a stream list per link)
+        self.streams = {mid: [interval, 0.0] for mid, interval in DEFAULT_STREAMS.items()}
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
         self.transport = transport
@@ -231,7 +234,6 @@ class Daemon:
         self.sim_mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
         self.sim_mav.robust_parsing = True
         self.links: list[Link] = []
-        self.streams = {mid: [interval, 0.0] for mid, interval in DEFAULT_STREAMS.items()}
         # The 50 Hz and 10 Hz streams are packed together by one compiled call per link
         # (sim_bridge.wire.FrameBatch: Codec.pack's bytes; pymavlink's encoders took ~50 us a
         # burst); their fields come from telemetry_fields.
@@ -590,7 +592,7 @@ class Daemon:
 
     def on_command(self, link: Link, msg, command: int, params: tuple[float, ...]) -> None:
         if command == CMD_SET_MESSAGE_INTERVAL:
-            result = self.set_message_interval(params[0], params[1])
+            result = self.set_message_interval(link, params[0], params[1])
             reason = None if result == ACCEPTED else f"message interval refused for id {params[0]}"
         elif command == CMD_REQUEST_MESSAGE:
             result = ACCEPTED if self.send_message(int(params[0]) if math.isfinite(params[0]) else -1, link) else UNSUPPORTED
@@ -607,10 +609,11 @@ class Daemon:
             self.send_heartbeat()
         self.flush_events()
 
-    def set_message_interval(self, msg_id: float, interval_us: float) -> int:
-        if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in self.streams:
+    def set_message_interval(self, link: Link, msg_id: float, interval_us: float) -> int:
+        """SET_MESSAGE_INTERVAL on ``link``: 0 the default rate, -1 off."""
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or int(msg_id) not in link.streams:
             return DENIED
-        stream = self.streams[int(msg_id)]
+        stream = link.streams[int(msg_id)]
         self._telemetry_due_s = -math.inf  # the streams' schedule is looked at again at the next step
         if interval_us == 0:
             stream[0] = DEFAULT_STREAMS[int(msg_id)]
@@ -702,36 +705,43 @@ class Daemon:
 
     def telemetry(self) -> None:
         now = self.now_s
-        if now < self._telemetry_due_s:  # no stream is due (9 sensor steps in 10 at 50 Hz streams)
+        if now < self._telemetry_due_s or not self.links:  # no stream is due (9 sensor steps in 10 at 50 Hz)
             return
         builders = None
-        burst: list = []  # the messages of the streams due now: one datagram per link (as PX4 packs them)
-        mask = 0  # and those of them packed by self.telemetry_frames
         frames = self.telemetry_frames
         slots = frames.slots
+        bits: dict[int, int] = {}  # the streams packed by self.telemetry_frames this step: each once
+        built: dict[int, list] = {}  # the others' messages: each built once (pymavlink), sent per link
         due = math.inf
-        for mid, stream in self.streams.items():
-            interval, last = stream
-            if now - last >= interval - 1e-9:
-                stream[1] = last = now
-                if self._nothing_to_say(mid):
-                    pass
-                elif mid in slots:
-                    mask |= frames.set(mid, self.telemetry_fields(mid))
-                else:
-                    if builders is None:
-                        builders = self._builders()
-                    burst.append(builders[mid])
-            next_s = last + interval
-            if next_s < due:
-                due = next_s
+        for link in self.links:  # each link its own streams; the due ones in one datagram (as PX4 packs them)
+            mask = 0
+            messages: list = []
+            for mid, stream in link.streams.items():
+                interval, last = stream
+                if now - last >= interval - 1e-9:
+                    stream[1] = last = now
+                    if self._nothing_to_say(mid):
+                        pass
+                    elif mid in slots:
+                        bit = bits.get(mid)
+                        if bit is None:
+                            bits[mid] = bit = frames.set(mid, self.telemetry_fields(mid))
+                        mask |= bit
+                    else:
+                        msgs = built.get(mid)
+                        if msgs is None:
+                            if builders is None:
+                                builders = self._builders()
+                            b = builders[mid](self.links[0].mav)
+                            built[mid] = msgs = b if isinstance(b, list) else [b]
+                        messages.extend(msgs)
+                next_s = last + interval
+                if next_s < due:
+                    due = next_s
+            if mask or messages:
+                link.send_many(messages, frames, mask)
         # the earliest time a stream can be due, less a microsecond: the test above decides
         self._telemetry_due_s = due - 1e-6
-        if (burst or mask) and self.links:
-            built = [build(self.links[0].mav) for build in burst]
-            messages = [msg for b in built for msg in (b if isinstance(b, list) else (b,))]
-            for link in self.links:
-                link.send_many(messages, frames, mask)
 
     def _nothing_to_say(self, mid: int) -> bool:
         """Before the first state, only HEARTBEAT and AUTOPILOT_VERSION have contents."""
