@@ -240,7 +240,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from flightctl.demo import run_demo
 
-    run_demo(args.controller, args.plot, args.profile)
+    try:
+        run_demo(args.controller, args.plot, args.profile)
+    except RuntimeError as exc:  # the vehicle refused a command (the processes are stopped by now)
+        print(f"flightctl demo: {exc}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

@@ -307,3 +307,17 @@ def test_fly_no_preview_builds_the_controller_as_the_service_does(capsys):
         assert code == 0, err
         results[flag] = json.loads(out.strip().splitlines()[-1])["rmse_m"]
     assert results[()] < 0.006 and results[("--no-preview",)] > 1.2 * results[()]
+
+
+def test_demo_says_which_command_the_vehicle_refused_without_a_traceback(monkeypatch, capsys):
+    """A refused command ends the demo (its processes already stopped) with status 1 and
+    the reason on stderr; it was a RuntimeError traceback."""
+    import flightctl.demo
+
+    def refused(*args, **kwargs):
+        raise RuntimeError("command 400 refused (MAV_RESULT 2): ['arming refused: not landed']")
+
+    monkeypatch.setattr(flightctl.demo, "run_demo", refused)
+    assert main(["demo"]) == 1
+    err = capsys.readouterr().err
+    assert "flightctl demo: command 400 refused" in err and "Traceback" not in err
