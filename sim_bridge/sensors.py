@@ -67,8 +67,12 @@ class Home:
 class SensorNoise:
     """Zero-mean Gaussian noise on the gyro and the accelerometer, per axis, seeded.
 
-    The draws come from one ``random.Random(seed)`` in a fixed order (gyro x, y, z, then
-    accelerometer x, y, z, each step), so a run is reproducible. A zero std draws nothing.
+    The draws come from one ``random.Random`` in a fixed order (gyro x, y, z, then
+    accelerometer x, y, z, each step). :meth:`at_step` seeds it from ``seed`` and the step's
+    sim time, so a step's noise depends on nothing else: a lockstep run is the same however
+    long the simulator ran before the autopilot connected or answered (drawn in sequence,
+    the noise followed the count of steps sent, which the connection's timing sets). A zero
+    std draws nothing.
     """
 
     gyro_std_rad_s: float = 0.0
@@ -82,6 +86,11 @@ class SensorNoise:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {value})")
         self._rng = random.Random(self.seed)
+
+    def at_step(self, time_usec: int) -> None:
+        """The draws from here on are those of the step at ``time_usec`` (~7 us: the noise
+        path is the interpreted one anyway)."""
+        self._rng.seed(self.seed * 2**64 + time_usec)
 
     def gyro(self, v: Vec3) -> Vec3:
         return self._perturb(v, self.gyro_std_rad_s)
@@ -259,6 +268,7 @@ class SensorStep:
         """The two frames at the plant's current state, sequence numbers ``seq`` and ``seq + 1``."""
         c = self.constants
         if self.noise is not None:
+            self.noise.at_step(time_usec)
             self.noise.draw_into(c, _GYRO_DRAWS, _ACCEL_DRAWS)
         if not self._still_air:
             plant = self.plant

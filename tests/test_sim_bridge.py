@@ -475,3 +475,51 @@ def test_step_messages_are_valid_mavlink():
     msgs = _mav().parse_buffer(data)
     assert [m.get_msgId() for m in msgs] == [107, 331, 115]
     assert {m.time_usec for m in msgs} == {0}
+
+
+class _ScriptedAutopilot(Autopilot):
+    """Answers each HIL_SENSOR with controls that are a function of its sim time alone
+    (zero until 0.4 s: the controls a free run holds, so two runs get the same inputs)."""
+
+    def answer(self, prefix: bytes = b"") -> None:
+        if self.controls is None or not self.unanswered:
+            return
+        frames = b""
+        for sensor in self.sensors[len(self.sensors) - self.unanswered:]:
+            t = sensor.time_usec * 1e-6  # stopped (as in a free run) until 0.4 s, then a climb
+            u = [0.0] * 4 if t < 0.4 else [1.08 * HOVER_U + 0.01 * math.sin(3.0 * t + k) for k in range(4)]
+            frames += _actuator_frame(self.mav, u)
+        self.sock.sendall(prefix + frames)
+        self.actuators_sent += self.unanswered
+        self.unanswered = 0
+
+
+def test_lockstep_is_deterministic_with_noise_wind_and_gusts(start_sim):
+    """The same answers at the same sim times give the same flight, byte for byte, however
+    long the simulator free-ran on the wall clock before the first answer (the vehicle rests
+    on the floor meanwhile; the gust follows sim time, and the noise draws the step's sim
+    time: drawn in sequence, they followed the count of steps sent since the connection,
+    whose timing moved them): two runs, every HIL_SENSOR, ODOMETRY and HIL_STATE_QUATERNION
+    of the lockstep part equal."""
+    args = ("--wind", "1.0", "0.5", "0.0", "--gust", "0.0", "2.0", "0.0", "0.5", "0.6",
+            "--gyro-noise", "0.02", "--accel-noise", "0.1", "--seed", "7")
+    runs = []
+    for pause_s in (0.0, 0.15):  # the second free-runs ~75 steps longer before its first answer
+        sim = start_sim(*args)
+        ap = _ScriptedAutopilot(sim.port)
+        ap.pump_for(pause_s) if pause_s else None
+        ap.controls = ()  # answer from now on (the scripted controls)
+        ap.run_steps(1500, ())
+        runs.append(ap)
+        ap.close()
+    start_us = 300_000  # both in lockstep by then (the second engaged at ~0.15 s)
+    end_us = min(ap.sensors[-1].time_usec for ap in runs)
+
+    def flight(ap):  # each message's payload bytes (the sequence numbers differ: the second sent more)
+        return [(m.get_type(), m.time_usec, bytes(m.get_payload())) for m in ap.sensors + ap.odometry + ap.states
+                if start_us <= m.time_usec <= end_us]
+
+    a, b = flight(runs[0]), flight(runs[1])
+    assert len(a) > 1000 and a == b
+    heights = [o.z for o in runs[0].odometry if o.time_usec >= start_us]
+    assert min(heights) < -0.1  # it left the floor (NED z up is negative), into the gust

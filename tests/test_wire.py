@@ -158,6 +158,7 @@ def test_the_compiled_sensor_step_is_the_composition_to_the_bit(noise_std):
             t_usec, seq = rng.randrange(2**40), rng.randrange(256)
             data = step.frames(t_usec, seq, 1, 51)
             state, force = plant.state, plant.specific_force_body_m_s2()
+            reference_noise.at_step(t_usec)
             sensor = tuple(hil_sensor_fields(state, force, 488.0, reference_noise))
             odometry = tuple(odometry_fields(state))
             values = step.values.tolist()
