@@ -61,6 +61,10 @@ class ControlPipeline:
         self.mixer = mixer
         self.lag = lag
         self.last_wrench = Wrench(mixer.airframe.weight_n, (0.0, 0.0, 0.0))
+        #: The controller part with design work its owner may do off the tick (a TVLQR flying
+        #: held setpoints: TVLQR.pending_designs), or None: what the daemon checks once a tick.
+        #: Read through wrappers (IntegralAction forwards attributes to the controller inside).
+        self.designer = getattr(controller, "off_tick_designer", None)
 
     def reset(self) -> None:
         self.controller.reset()

@@ -103,7 +103,17 @@ _SCHEDULE_TOLERANCE_SQ = SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M
 HELD_GRID_RAD = 0.02
 HELD_GRID_THRUST = 0.1
 HELD_CACHE_SIZE = 4096
+#: Deferred designs (``defer_held_designs``): while a cell waits for its design, the nearest
+#: designed cell within this many cells on each axis flies (see TVLQR._held_stand_in).
+HELD_STAND_IN_CELLS = 2
 _MISSING = object()
+#: The grid offsets a stand-in is looked for at, nearest first (Euclidean in cells; ties in
+#: a fixed order, so a flight is reproducible).
+_STAND_IN_OFFSETS = tuple(sorted(
+    ((i, j, k) for i in range(-HELD_STAND_IN_CELLS, HELD_STAND_IN_CELLS + 1)
+     for j in range(-HELD_STAND_IN_CELLS, HELD_STAND_IN_CELLS + 1)
+     for k in range(-HELD_STAND_IN_CELLS, HELD_STAND_IN_CELLS + 1) if (i, j, k) != (0, 0, 0)),
+    key=lambda d: (d[0] * d[0] + d[1] * d[1] + d[2] * d[2], d)))
 
 
 # --- the model ---------------------------------------------------------------------------
@@ -599,7 +609,10 @@ class TVLQR:
 
     Without a trajectory (``trajectory=None``: the service, which flies setpoints whose
     future it does not know) it holds each reference as the LTV MPC does: see
-    :meth:`_update_held`.
+    :meth:`_update_held`. Its gains are then designed as the grid cells they are scheduled
+    on are first flown: inside :meth:`update` by default, or, with
+    ``defer_held_designs=True`` (the service), by the owner off the tick through
+    :meth:`pending_designs`, :meth:`design_held` and :meth:`store_held`.
 
     ``u = u0(t) - K_k (x - x0(t))`` with ``k = floor(t rate_hz)`` (clamped at 0; the hover
     CARE gain and the final hold after the horizon). The nominal ``x0, u0`` comes from the
@@ -645,6 +658,7 @@ class TVLQR:
         qf_diag=None,
         duration_s: float | None = None,
         method: str = "zoh",
+        defer_held_designs: bool = False,
     ) -> None:
         if q_diag is None:
             from flightctl.params import load_flight_params  # lazy: params imports controllers
@@ -664,7 +678,12 @@ class TVLQR:
             airframe, tuple(q_diag), tuple(r_diag), max_position_error_m=max_position_error_m, tilt_max_rad=tilt_max_rad
         )
         self._q, self._r = np.diag(np.asarray(q_diag, dtype=float)), np.diag(np.asarray(r_diag, dtype=float))
-        self._held_gains: dict[tuple[int, int, int, int], tuple] = {}
+        self._held_gains: dict[tuple[int, int, int], tuple | None] = {}
+        #: Setpoint mode: False designs a cell's gain inside update(), on the tick that first
+        #: flies it (in-process flights without an owner); True queues it for the owner (the
+        #: service's daemon, which sets this before the controller flies), see pending_designs.
+        self.defer_held_designs = defer_held_designs
+        self._held_pending: dict[tuple[int, int, int], tuple | None] = {}  # queued cell -> its stand-in gains
         self.held_designs = 0  # setpoint mode: gains designed so far (grid points flown)
         self.held_design_failures = 0  # of which had no DARE solution (the hover gain flew there)
         if trajectory is None:  # setpoint mode (the service): the reference is held, see _update_held
@@ -697,6 +716,13 @@ class TVLQR:
         trans = tuple(tuple(float(row[i]) for i in (0, 1, 2, 6, 7, 8)) for row in k)
         rot = tuple(tuple(float(row[i]) for i in (3, 4, 5, 9, 10, 11)) for row in k)
         return trans, rot, float(k[1, 3]), float(k[2, 4])
+
+    @property
+    def off_tick_designer(self) -> TVLQR | None:
+        """This controller if it has design work an owner may do off the tick (setpoint mode:
+        :meth:`pending_designs`), else None; :class:`~flightctl.pipeline.ControlPipeline`
+        reads it (through wrappers) into ``pipeline.designer``."""
+        return self if self.design is None else None
 
     @property
     def gain_matrix(self) -> np.ndarray:
@@ -737,9 +763,14 @@ class TVLQR:
         yaw 0 turned by ``psi``: state and reference are turned into the reference's heading
         frame, where the operating point is the reference's roll, pitch and thrust alone.
         Gains are scheduled on a grid of those (``HELD_GRID_RAD``, ``HELD_GRID_THRUST`` of the
-        weight), each designed the first time it is flown (a DARE, ~3 ms here: that tick is
-        late, once per grid point) and kept (at most ``HELD_CACHE_SIZE``). A reference that is
-        not finite, or a grid point with no stabilising solution, is the hover LQR's tick."""
+        weight), each designed when it is first flown (a DARE, 1.2-3 ms here) and kept (at
+        most ``HELD_CACHE_SIZE``). By default the design runs here, on the tick that first
+        flies the cell (that tick is late, once per grid point: fine in-process). With
+        ``defer_held_designs`` (the service) this tick never designs: the cell is queued for
+        the owner (:meth:`pending_designs`), and until its gain is stored (:meth:`store_held`)
+        the cell flies a stand-in, the nearest designed cell's gain about this reference's own
+        nominal (:meth:`_held_stand_in`; the hover LQR's tick if none is near). A reference that
+        is not finite, or a grid point with no stabilising solution, is the hover LQR's tick."""
         hover = self.hover
         if reference.position_m is None:
             return hover.update(t_s, state, reference)
@@ -774,22 +805,83 @@ class TVLQR:
                 round(thrust / (HELD_GRID_THRUST * af.weight_n)))
         gains = self._held_gains.get(cell, _MISSING)
         if gains is _MISSING:
-            try:
-                gains = self._held_design(cell)
-            except (np.linalg.LinAlgError, ValueError):  # no stabilising solution there
-                self.held_design_failures += 1
-                gains = None
-            self._held_gains[cell] = gains
-            if len(self._held_gains) > HELD_CACHE_SIZE:
-                del self._held_gains[next(iter(self._held_gains))]  # the oldest
+            if self.defer_held_designs:
+                gains = self._held_pending.get(cell, _MISSING)
+                if gains is _MISSING:  # queued for the owner; the stand-in flies meanwhile
+                    gains = self._held_stand_in(cell)
+                    self._held_pending[cell] = gains
+                    if len(self._held_pending) > HELD_CACHE_SIZE:  # (an owner that never comes)
+                        del self._held_pending[next(iter(self._held_pending))]
+            else:
+                gains = self.design_held(cell)
+                self.store_held(cell, gains)
         if gains is None:
             return hover.update(t_s, state, reference)
         return self._track(t_s, state_h, reference_h, 0.0, sample, sample, gains)
 
+    # --- setpoint mode: the owner's API for designs deferred off the tick --------------------
+
+    def pending_designs(self) -> tuple[tuple[int, int, int], ...]:
+        """The grid cells flown but not designed yet (deferred mode), oldest first: the work
+        for :meth:`design_held` and :meth:`store_held`. Empty, and cheap, when there is none."""
+        return tuple(self._held_pending) if self._held_pending else ()
+
+    def design_held(self, cell: tuple[int, int, int]) -> tuple | None:
+        """The gains of grid cell ``cell`` (:meth:`_held_design`), or None if the model has no
+        stabilising solution there (the cell then flies the hover LQR). Pure: reads only the
+        configuration fixed at construction (airframe, schedule rate, ``Q``, ``R``) and changes
+        nothing, so the owner may run it in any thread; hand the result to :meth:`store_held`."""
+        try:
+            return self._held_design(cell)
+        except (np.linalg.LinAlgError, ValueError):  # no stabilising solution there
+            return None
+
+    def store_held(self, cell: tuple[int, int, int], gains: tuple | None) -> None:
+        """Keep :meth:`design_held`'s result for ``cell``: from the next :meth:`update` on the
+        cell flies it. Call it in the thread that calls :meth:`update` (between ticks). A cell
+        stored already keeps its first design; past ``HELD_CACHE_SIZE`` the oldest goes."""
+        self._held_pending.pop(cell, None)
+        held = self._held_gains
+        if cell in held:
+            return
+        if gains is None:
+            self.held_design_failures += 1
+        else:
+            self.held_designs += 1
+        held[cell] = gains
+        if len(held) > HELD_CACHE_SIZE:
+            del held[next(iter(held))]  # the oldest
+
+    def _held_stand_in(self, cell: tuple[int, int, int]) -> tuple | None:
+        """What a queued cell flies until its own gain is stored: the gain of the nearest
+        designed cell within ``HELD_STAND_IN_CELLS`` on each axis, else None (the hover LQR).
+
+        A reference moves into a new cell from a neighbouring one, whose gain differs from
+        the new cell's by about what the grid already allows within a cell (0.7-1.3 % of the
+        largest entry per half attitude cell), flown about the new reference's own nominal;
+        the hover LQR's tick is another controller (a CARE gain ~25 % stiffer than the 100 Hz
+        DARE gain, its own thrust rule): a jump in, and one back out when the gain arrives.
+        Measured in-process, the designs stored 1 tick (lockstep) or 3 ticks (real time)
+        after they were queued: on a 0.5 m, 2.5 s circle (364 new cells in 4 s) the stand-in
+        ticks' wrench differs from the designed gain's by 1.0e-4 N m on average against
+        26e-4 for the hover LQR, and the RMSE is 194.7 / 209.4 mm against 253.3 / 347.5 (inline
+        designs: 193.2); on the 12 s circle (17 cells) and the diamond (97) both stay within
+        0.25 mm of the inline RMSE (the hover LQR's a little lower: it tracks those two a
+        little better than this controller does), its deviation from the designed wrench 2x
+        and 9x the stand-in's. Found once per cell, on the tick that queues it (at most
+        ``len(_STAND_IN_OFFSETS)`` = 124 lookups)."""
+        held = self._held_gains
+        i, j, k = cell
+        for di, dj, dk in _STAND_IN_OFFSETS:
+            gains = held.get((i + di, j + dj, k + dk))
+            if gains is not None:
+                return gains
+        return None
+
     def _held_design(self, cell: tuple[int, int, int]) -> tuple:
         """The DARE gain (``Q dt, R dt`` at the schedule rate, as the recursion) of the model
         linearised at the grid point ``cell``: the roll, pitch and thrust of the cell's
-        centre, yaw 0, at rest."""
+        centre, yaw 0, at rest. Raises if there is no stabilising solution; changes nothing."""
         import scipy.linalg
 
         x0 = np.zeros((1, 12))
@@ -802,7 +894,6 @@ class TVLQR:
         k = np.linalg.solve(rd + bd[0].T @ p @ bd[0], bd[0].T @ p @ ad[0])
         if not np.all(np.isfinite(k)):
             raise ValueError("the DARE gain is not finite")
-        self.held_designs += 1
         return self._gain_entry(k)
 
     def _track(self, t_s: float, state: VehicleState, reference: Reference, f: float, lo: tuple, hi: tuple,

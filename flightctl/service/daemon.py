@@ -240,6 +240,7 @@ class Daemon:
         self.telemetry_frames = wire.FrameBatch(wire.TELEMETRY)
         self._ned_of: tuple = (None, None)  # (state, its NED/FRD attitude and position): once per state
         self._telemetry_due_s = -math.inf  # telemetry(): no stream can be due before this (vehicle s)
+        self._design_in_flight: asyncio.Future | None = None  # _design_off_tick's, in real time
         self.state: VehicleState | None = None
         self.now_s = 0.0
         self.boot_us = 0  # the vehicle clock (us): monotonic across simulator reconnects
@@ -317,6 +318,9 @@ class Daemon:
         ticked = tick_index != self._last_tick_index
         if ticked:
             self._last_tick_index = tick_index
+            designer = self.pipeline.designer  # design work the tick defers (tvlqr's held gains); None: any other
+            if designer is not None:
+                designer.defer_held_designs = True  # (so a pipeline just swapped in never designs on its first tick)
             t0 = time.perf_counter()
             self.control_tick(state)
             compute_s = time.perf_counter() - t0
@@ -325,6 +329,8 @@ class Daemon:
             self.attitude_stats.record(self.now_s, self.now_s, compute_s)
             if self.log is not None:
                 self.log_tick(state, compute_s, 0.0)
+            if designer is not None:
+                self._design_off_tick(designer)
         self.telemetry()
 
     def _sensor_period_changed(self, dt_us: int) -> None:
@@ -359,6 +365,9 @@ class Daemon:
         started = time.perf_counter()
         if self.state is None or self._sim_writer is None:
             return
+        designer = self.pipeline.designer  # design work the tick defers (tvlqr's held gains); None: any other
+        if designer is not None:
+            designer.defer_held_designs = True  # (so a pipeline just swapped in never designs on its first tick)
         self.control_tick(self.state)
         self.send_actuators()
         compute_s = time.perf_counter() - started
@@ -366,6 +375,39 @@ class Daemon:
         if self.log is not None:
             self.log_tick(self.state, compute_s, max(started - deadline_s, 0.0))
         self.telemetry()  # after the actuators are out: telemetry never delays a motor command
+        if designer is not None:
+            self._design_off_tick(designer)
+
+    def _design_off_tick(self, designer) -> None:
+        """The design work the last tick queued (tvlqr's held gains, ``designer.pending_designs()``),
+        done off the tick. Lockstep: here, synchronously, right after the tick's actuator message
+        (vehicle time stands still meanwhile, so flights stay deterministic; the next tick flies
+        the new gain). Real time: one design at a time in the loop's default executor, stored by
+        a done-callback in the loop's thread, between ticks (as ParameterService._build_off_tick
+        builds a pipeline); the queued cell flies its stand-in until then."""
+        pending = designer.pending_designs()
+        if not pending:
+            return
+        if self.options.lockstep:
+            for cell in pending:
+                designer.store_held(cell, designer.design_held(cell))
+            return
+        if self._design_in_flight is not None:  # at most one at a time, across pipeline swaps
+            return
+        cell = pending[0]
+        future = asyncio.get_running_loop().run_in_executor(None, designer.design_held, cell)
+        self._design_in_flight = future
+
+        def done(fut: asyncio.Future) -> None:  # in the loop thread, between ticks
+            self._design_in_flight = None
+            if fut.cancelled():
+                return
+            exc = fut.exception()
+            if exc is not None:  # a bug, not "no solution" (design_held returns None for that): hover LQR there
+                print(f"flightctl: tvlqr gain design for cell {cell} failed: {exc!r}", file=sys.stderr, flush=True)
+            designer.store_held(cell, None if exc is not None else fut.result())
+
+        future.add_done_callback(done)
 
     def control_tick(self, state: VehicleState) -> None:
         target = self.commander.target(self.now_s)
