@@ -65,6 +65,9 @@ class ControlPipeline:
         #: held setpoints: TVLQR.pending_designs), or None: what the daemon checks once a tick.
         #: Read through wrappers (IntegralAction forwards attributes to the controller inside).
         self.designer = getattr(controller, "off_tick_designer", None)
+        #: The schedule of a position loop slower than the tick (pd's 100 Hz), or None when the
+        #: controller closes position and attitude in the one tick (lqr, tvlqr, luukkonen, ...).
+        self.outer_divider = getattr(controller, "outer_loop_divider", None)
 
     def reset(self) -> None:
         self.controller.reset()

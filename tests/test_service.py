@@ -9,6 +9,7 @@ import importlib.util
 import math
 import os
 import random
+import re
 import subprocess
 import sys
 
@@ -375,3 +376,40 @@ def test_ctrl_sel_switches_to_mpc_off_the_tick_and_it_flies():
         assert math.dist((pos.x, pos.y, pos.z), (0.0, 0.5, -1.0)) < 0.01
     finally:
         s.stop()
+
+
+@pytest.mark.parametrize("controller", ["pd", "lqr"])
+def test_each_loop_reports_its_timing(controller):
+    """Issue 3: per-loop timing (period, lateness, misses), exposed. Once a second
+    NAMED_VALUE_FLOAT carries the attitude loop's (att_*) and, where the controller has a
+    position loop slower than the tick (pd: 100 Hz), the position loop's (pos_*); the
+    daemon's exit line gives both loops whole. In lockstep nothing is late or missed."""
+    s = start_stack(controller, serve_args=("--no-log",))
+    try:
+        api = s.api
+        take_off(api, 1.0)
+        api.position_ned(0.2, 0.0, -1.0)
+        assert api.command(SET_MODE, 1, 6, 0).result == 0
+        values: dict[str, float] = {}
+
+        def keep():
+            api.position_ned(0.2, 0.0, -1.0)
+
+        end_ms = api.sim_ms + 2500
+        while api.sim_ms < end_ms:
+            for m in api.poll():
+                if m.get_type() == "NAMED_VALUE_FLOAT":
+                    values[m.name.rstrip("\x00")] = m.value
+                elif m.get_type() == "LOCAL_POSITION_NED":
+                    keep()
+    finally:
+        s.stop()
+    assert values["att_miss"] == 0 and values["att_late99"] == 0 and values["att_cpu99"] > 0
+    exit_lines = "\n".join(s.processes.output["flightctl"])
+    assert "attitude loop: " in exit_lines and "0 missed" in exit_lines and "period 2000 us" in exit_lines
+    if controller == "pd":
+        # every 10 ms, and at once on a new setpoint (50 Hz here): some periods are shorter
+        assert 8000 <= values["pos_period"] <= 10000 and values["pos_miss"] == 0
+        assert re.search(r"position loop: \d+ ticks, 0 missed \(0.00 %\), period (8|9)\d\d\d us", exit_lines)
+    else:  # lqr closes position and attitude in one 500 Hz loop
+        assert not any(name.startswith("pos_") for name in values) and "position loop" not in exit_lines

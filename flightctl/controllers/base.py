@@ -46,9 +46,11 @@ class RateDivider:
         self.period_s = 1.0 / rate_hz
         self._tolerance_s = 0.5 / tick_hz
         self._next_s = -math.inf
+        self.fired = 0  # times it fired: an owner tells the ticks the slower loop ran on by it
 
     def due(self, t_s: float) -> bool:
         if t_s + self._tolerance_s >= self._next_s:
+            self.fired += 1
             # Schedule on the grid so rounding never accumulates.
             if self._next_s == -math.inf:
                 self._next_s = t_s + self.period_s

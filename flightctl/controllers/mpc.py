@@ -457,6 +457,11 @@ class MPC:
 
     # --- the controller ------------------------------------------------------------------
 
+    @property
+    def outer_loop_divider(self):
+        """The replan schedule (its ``fired`` count says which ticks a plan was made on)."""
+        return self._divider
+
     def reset(self) -> None:
         """Forget the plan, the rotor estimate, the statistics and the solver's warm start
         (a new OSQP instance, so that a repeated flight is identical)."""

@@ -335,6 +335,11 @@ class NMPC:
 
     # --- the controller ------------------------------------------------------------------
 
+    @property
+    def outer_loop_divider(self):
+        """The replan schedule (its ``fired`` count says which ticks a plan was made on)."""
+        return self._divider
+
     def reset(self) -> None:
         """Forget the plan, the rotor estimate, the statistics and the warm start."""
         self.fallback.reset()

@@ -161,6 +161,11 @@ class CascadedPD:
     def attitude_target(self) -> AttitudeTarget:
         return self._target
 
+    @property
+    def outer_loop_divider(self) -> RateDivider:
+        """The position loop's schedule (its ``fired`` count says which ticks it ran on)."""
+        return self._divider
+
     def new_setpoint(self) -> None:
         """A new setpoint arrived (MAVLink offboard): the position loop runs at the next tick,
         then every period from there, so the setpoint reaches the motors within one

@@ -266,6 +266,10 @@ class Daemon:
         self.sim_steps = 0
         self.bad_sim_frames = 0
         self.attitude_stats = LoopStats("attitude", 1.0 / rates.attitude_hz)
+        #: the position loop's runs, where it is slower than the tick (pd at 100 Hz; mpc's replans)
+        self.position_stats = LoopStats("position", 1.0 / rates.position_hz, window=1000)
+        self._position_runs = 0  # the pipeline's outer_divider.fired at the last recorded run
+        self._position_last_s: float | None = None  # when that run started (the loop's clock)
         self._ticker: PreciseTicker | None = None
         self.parameters = ParameterService(self)  # PARAM_* messages (flightctl.service.parameters)
         self.log: FlightLog | None = None  # opened by run()
@@ -327,6 +331,9 @@ class Daemon:
         self.send_actuators()  # first: the simulator steps on while the bookkeeping below runs
         if ticked:
             self.attitude_stats.record(self.now_s, self.now_s, compute_s)
+            divider = self.pipeline.outer_divider
+            if divider is not None and divider.fired != self._position_runs:
+                self._record_position_run(divider, self.now_s, self.now_s, compute_s)
             if self.log is not None:
                 self.log_tick(state, compute_s, 0.0)
             if designer is not None:
@@ -372,11 +379,25 @@ class Daemon:
         self.send_actuators()
         compute_s = time.perf_counter() - started
         self.attitude_stats.record(deadline_s, started, compute_s)
+        divider = self.pipeline.outer_divider
+        if divider is not None and divider.fired != self._position_runs:
+            self._record_position_run(divider, deadline_s, started, compute_s)
         if self.log is not None:
             self.log_tick(self.state, compute_s, max(started - deadline_s, 0.0))
         self.telemetry()  # after the actuators are out: telemetry never delays a motor command
         if designer is not None:
             self._design_off_tick(designer)
+
+    def _record_position_run(self, divider, deadline_s: float, started_s: float, compute_s: float) -> None:
+        """The tick just flown ran the position loop too: its statistics (lateness and compute
+        are the tick's, which carried it; a gap of more than 1.5 of its periods since its last
+        run counts the runs it missed)."""
+        self._position_runs = divider.fired
+        stats, last = self.position_stats, self._position_last_s
+        if last is not None and started_s - last > 1.5 * stats.period_s:
+            stats.miss(round((started_s - last) / stats.period_s) - 1)
+        self._position_last_s = started_s
+        stats.record(deadline_s, started_s, compute_s)
 
     def _design_off_tick(self, designer) -> None:
         """The design work the last tick queued (tvlqr's held gains, ``designer.pending_designs()``),
@@ -831,6 +852,10 @@ class Daemon:
         def named_values(m):
             st = self.attitude_stats.summary()
             values = (("att_late99", st["lateness_p99_us"]), ("att_miss", st["misses"]), ("att_cpu99", st["compute_p99_us"]))
+            if self.pipeline.outer_divider is not None:
+                pos = self.position_stats.summary()
+                values += (("pos_period", pos["period_mean_us"]), ("pos_late99", pos["lateness_p99_us"]),
+                           ("pos_miss", pos["misses"]))
             return [m.named_value_float_encode(t_ms, name.encode(), float(v) if math.isfinite(v) else -1.0)
                     for name, v in values]
 
@@ -907,6 +932,8 @@ class Daemon:
             return
         final = {f"attitude_{k}": f"{v:g}" for k, v in self.attitude_stats.summary().items()}
         final["attitude_loop"] = self.attitude_stats.line()
+        if self.position_stats.ticks:
+            final["position_loop"] = self.position_stats.line()
         counts = log.close(final)
         if log.error is not None:
             print(f"flightctl: {log.error}", file=sys.stderr, flush=True)
@@ -944,6 +971,8 @@ class Daemon:
         if self._ticker is not None:
             self._ticker.stop()
         print(f"flightctl: {self.attitude_stats.line()}", flush=True)
+        if self.position_stats.ticks:
+            print(f"flightctl: {self.position_stats.line()}", flush=True)
         for task in (sim, beat):
             task.cancel()
         for link in self.links:
