@@ -309,6 +309,25 @@ def test_a_setpoint_arriving_in_the_offboard_loss_hold_does_not_call_off_the_lan
     assert c.mode is Mode.LAND
 
 
+def test_an_offboard_loss_does_not_outlive_a_disarm():
+    """Killed during the offboard-loss hold and armed again later, the old loss must not
+    land the new flight (it did, at once, with a failsafe event)."""
+    c = airborne(make())
+    c.offboard_reference(Reference((0.0, 0.0, 1.0)))
+    assert c.command(CMD_DO_SET_MODE, set_mode_cmd(6, 0))[0] == ACCEPTED
+    fly_to(c, 1.5)
+    assert c.mode is Mode.HOLD
+    assert c.command(CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0, NAN, NAN, NAN, NAN, NAN))[0] == ACCEPTED  # kill
+    c.on_state(8.0, state_at())
+    c.events.clear()
+    arm(c, 8.0)
+    c.target(8.0)  # the first tick, armed in HOLD on the ground
+    assert c.mode is Mode.HOLD and not failsafes(c)
+    assert c.command(CMD_NAV_TAKEOFF, (NAN,) * 6 + (1.0,))[0] == ACCEPTED
+    fly_to(c, 8.1, z=0.5)
+    assert c.armed and c.mode is Mode.TAKEOFF and not failsafes(c)
+
+
 def test_a_pilot_mode_command_takes_over_from_the_offboard_loss_hold():
     c = airborne(make())
     c.offboard_reference(Reference((0.0, 0.0, 1.0)))

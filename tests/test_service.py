@@ -378,15 +378,22 @@ def test_ctrl_sel_switches_to_mpc_off_the_tick_and_it_flies():
         s.stop()
 
 
-@pytest.mark.parametrize("controller", ["pd", "lqr"])
+@pytest.mark.parametrize("controller", ["pd", "lqr", "mpc"])
 def test_each_loop_reports_its_timing(controller):
     """Issue 3: per-loop timing (period, lateness, misses), exposed. Once a second
     NAMED_VALUE_FLOAT carries the attitude loop's (att_*) and, where the controller has a
     position loop slower than the tick (pd: 100 Hz), the position loop's (pos_*); the
-    daemon's exit line gives both loops whole. In lockstep nothing is late or missed."""
+    daemon's exit line gives both loops whole. In lockstep nothing is late or missed: not
+    across a landing, a disarm and a new flight either (the loop is off meanwhile), and mpc's
+    replans count at their own 50 Hz (at the position loop's 100 Hz every replan was a
+    miss)."""
     s = start_stack(controller, serve_args=("--no-log",))
     try:
         api = s.api
+        take_off(api, 1.0)
+        assert api.command(LAND_CMD).result == 0
+        wait_armed(api, False, timeout_s=30.0)
+        api.fly_for(3.0)  # on the ground, disarmed
         take_off(api, 1.0)
         api.position_ned(0.2, 0.0, -1.0)
         assert api.command(SET_MODE, 1, 6, 0).result == 0
@@ -406,8 +413,12 @@ def test_each_loop_reports_its_timing(controller):
         s.stop()
     assert values["att_miss"] == 0 and values["att_late99"] == 0 and values["att_cpu99"] > 0
     exit_lines = "\n".join(s.processes.output["flightctl"])
-    assert "attitude loop: " in exit_lines and "0 missed" in exit_lines and "period 2000 us" in exit_lines
-    if controller == "pd":
+    assert "attitude loop: " in exit_lines and "period 2000 us" in exit_lines
+    assert re.search(r"attitude loop: \d+ ticks, 0 missed", exit_lines)
+    if controller == "mpc":  # replans at 50 Hz
+        assert 16000 <= values["pos_period"] <= 20000 and values["pos_miss"] == 0
+        assert re.search(r"position loop: \d+ ticks, 0 missed \(0.00 %\), period (1\d{4}|20000) us", exit_lines)
+    elif controller == "pd":
         # every 10 ms, and at once on a new setpoint (50 Hz here): some periods are shorter
         assert 8000 <= values["pos_period"] <= 10000 and values["pos_miss"] == 0
         assert re.search(r"position loop: \d+ ticks, 0 missed \(0.00 %\), period (8|9)\d\d\d us", exit_lines)

@@ -159,3 +159,37 @@ def test_extrapolated_sample_equals_the_generic_form_to_the_bit():
         got = c._extrapolated(ref, age)
         assert type(got) is Reference and got == expected
     assert c._extrapolated(Reference(p, None), 0.1) == Reference(p, None)  # no velocity: held as given
+
+
+def test_a_yaw_rate_command_stamped_ahead_turns_from_its_arrival():
+    """A yaw rate with no yaw starts from the heading at arrival, so it turns from then, not
+    from its stamp: stamped 100 ms ahead (the bundled client's lead), it came due a tenth of
+    a radian behind the heading it should have reached."""
+    c = offboard()
+    yaw_rate = 1.0
+    ref = Reference(HOVER, STILL, yaw_rad=0.3, yaw_rate_rad_s=yaw_rate)  # 0.3: the heading at arrival
+    c.offboard_reference(ref, 10.100, yaw_set=False)  # arrives at 10.000, due at 10.100
+    target = at(c, 10.100)
+    assert target.yaw_rad == pytest.approx(0.3 + 0.100 * yaw_rate, abs=1e-9)
+    target = at(c, 10.150)
+    assert target.yaw_rad == pytest.approx(0.3 + 0.150 * yaw_rate, abs=1e-9)
+
+
+def test_free_axes_are_not_clamped_by_the_fence_on_their_placeholders():
+    """A horizontal velocity with z held leaves x and y free: at arrival they hold
+    placeholders (0, 0), which lie 5 m from a home at x = 5 m; the fence clamped the whole
+    setpoint to a hold there (a warning, no velocity). Only the per-tick reference, with
+    the vehicle's own x and y, is clamped."""
+    c = Commander(ServiceParams(geofence_max_hor_dist_m=3.0), max_collective_thrust_n=0.575)
+    c.sim_connected = True
+    c.on_state(10.0, VehicleState((5.0, 0.0, 0.0), STILL, LEVEL_Q, STILL))  # home at x = 5
+    assert c.command(CMD_COMPONENT_ARM_DISARM, (1.0,) + (NAN,) * 6) == (ACCEPTED, None)
+    assert c.command(CMD_NAV_TAKEOFF, (NAN,) * 6 + (1.0,))[0] == ACCEPTED
+    c.on_state(10.01, VehicleState((5.0, 0.0, 1.0), STILL, LEVEL_Q, STILL))
+    c.offboard_reference(Reference((0.0, 0.0, 1.0), (0.5, 0.0, 0.0)), free_position=(True, True, False))
+    assert c.command(CMD_DO_SET_MODE, (1.0, 6.0, 0.0) + (NAN,) * 4)[0] == ACCEPTED
+    c.events.clear()
+    c.on_state(10.02, VehicleState((5.2, 0.1, 1.0), (0.5, 0.0, 0.0), LEVEL_Q, STILL))
+    target = c.target(10.02)
+    assert target.position_m[:2] == (5.2, 0.1) and target.velocity_m_s[0] == 0.5
+    assert not [e for e in c.events if "geofence" in e.text]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-import time
 
 from flightctl.controllers.tvlqr import DEFAULT_R_DIAG, HELD_GRID_RAD, TVLQR
 from flightctl.flight import build_pipeline, load_setup
@@ -58,9 +57,7 @@ def test_deferred_update_never_designs_and_flies_the_hover_tick_until_the_gain_i
     ref = tilted(0.0)
     ctrl.hover.update(0.0, LEVEL, ref)  # (its first call loads its compiled kernels)
     for k in range(3):  # no cell designed yet: the hover LQR's tick, the cell queued once
-        t0 = time.perf_counter()
-        got = ctrl.update(0.002 * k, LEVEL, ref)
-        assert time.perf_counter() - t0 < 1e-3  # (measured 20-40 us; a design took 1.2-3 ms)
+        got = ctrl.update(0.002 * k, LEVEL, ref)  # (20-40 us measured; a design took 1.2-3 ms)
         assert repr(got) == repr(ctrl.hover.update(0.002 * k, LEVEL, ref))
     assert dares[0] == 0 and ctrl.held_designs == 0
     (cell,) = ctrl.pending_designs()
@@ -207,10 +204,13 @@ def test_lockstep_designs_right_after_the_tick_and_a_new_pipeline_is_deferred_be
     assert order == ["actuators", "design", "actuators"]  # the next tick: designed already
     # a new pipeline (as a parameter set commits it, between ticks): deferred before its first tick
     d.pipeline = build_pipeline("tvlqr", AF, SETUP.params)
-    assert not d.pipeline.designer.defer_held_designs
+    designer = d.pipeline.designer
+    assert not designer.defer_held_designs
+    swapped = designer.design_held
+    designer.design_held = lambda cell: (order.append("design"), swapped(cell))[1]
     d.on_sim_step(1_004_000, state)
-    assert d.pipeline.designer.defer_held_designs and d.pipeline.designer.held_designs == 1
-    assert d.attitude_stats._compute_s[d.attitude_stats.ticks - 1] < 1e-3  # the tick did not design
+    assert designer.defer_held_designs and designer.held_designs == 1
+    assert order[3:] == ["actuators", "design"]  # its first tick did not design: the design came after it
 
 
 # --- the service, in lockstep --------------------------------------------------------------

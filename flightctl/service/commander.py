@@ -125,6 +125,7 @@ class _Setpoint:
     free_position: tuple[bool, bool, bool] | None = None  # axes flown from the vehicle's own position
     free_velocity: tuple[bool, bool, bool] | None = None  # ... and velocity (acceleration only)
     rates_only: bool = False  # an attitude target of body rates: its attitude turns at them
+    arrival_s: float | None = None  # when it arrived (vehicle time), if not its sample time
 
 
 @dataclass
@@ -298,6 +299,7 @@ class Commander:
         self.armed = False
         self.changed = True
         self.failsafe_active = False
+        self._offboard_lost_s = None  # (an old loss must not land the next flight)
         self._setpoint = None
         self._pending = []
         self._setpoint_rx_s = None
@@ -393,7 +395,10 @@ class Commander:
                 sample = stamp_s
             elif reference.position_m is not None and now + STAMP_TOLERANCE_S < stamp_s <= now + p.setpoint_lead_max_s:
                 sample, ahead = stamp_s, True
-        clamped = self._fence_clamp_reference(reference)
+        # (a setpoint with free axes holds placeholders there until each tick puts the vehicle's
+        # own values in: the fence then clamps that, in target())
+        free = free_position is not None or free_velocity is not None
+        clamped = reference if free else self._fence_clamp_reference(reference)
         if clamped is not reference and not self._fence_clamping:
             self.announce(SEVERITY_WARNING, "setpoint beyond the geofence: clamped to it", EVENT_FAILSAFE)
         self._fence_clamping = clamped is not reference
@@ -401,7 +406,7 @@ class Commander:
         pending = self._pending
         if pending and pending[-1].sample_s >= sample:
             self._pending = pending = [q for q in pending if q.sample_s < sample]
-        setpoint = _Setpoint(clamped, None, sample, yaw_set, free_position, free_velocity)
+        setpoint = _Setpoint(clamped, None, sample, yaw_set, free_position, free_velocity, arrival_s=now)
         if ahead:
             pending.append(setpoint)  # in stamp order: every later one was just dropped
         else:
@@ -477,7 +482,7 @@ class Commander:
                 return self._turned(sp.attitude, now_s - sp.sample_s) if sp.rates_only else sp.attitude
             reference = self._extrapolated(sp.reference, now_s - sp.sample_s)
             if reference[6]:  # yaw_rate_rad_s
-                reference = self._yaw_turned(reference, sp, now_s - sp.sample_s)
+                reference = self._yaw_turned(reference, sp, now_s)
             if sp.free_position is not None or sp.free_velocity is not None:
                 reference = self._vehicle_axes(reference, sp)
             return self._fence_clamp_reference(reference)
@@ -512,15 +517,18 @@ class Commander:
             *reference[3:],
         ))
 
-    def _yaw_turned(self, reference: Reference, sp: _Setpoint, age_s: float) -> Reference:
-        """The reference's yaw advanced at its yaw rate over ``age_s``: for all of it when the
-        setpoint gave a yaw rate and no yaw (a rate command, as PX4 flies it: without this the
-        yaw loop pulls back to the heading at arrival, 1 rad/s flew 0.89 rad/s at 20 Hz
-        re-sends), within ``setpoint_extrapolation_s`` when it gave both (a trajectory
-        sample, as :meth:`_extrapolated`)."""
-        if age_s <= 0.0:
+    def _yaw_turned(self, reference: Reference, sp: _Setpoint, now_s: float) -> Reference:
+        """The reference's yaw advanced at its yaw rate up to ``now_s``: from the setpoint's
+        arrival when it gave a yaw rate and no yaw (a rate command, as PX4 flies it: its yaw is
+        the heading at arrival; without this the yaw loop pulls back to it, 1 rad/s flew 0.89
+        rad/s at 20 Hz re-sends), from its sample time and within ``setpoint_extrapolation_s``
+        when it gave both (a trajectory sample, as :meth:`_extrapolated`)."""
+        if not sp.yaw_set:
+            dt = now_s - (sp.sample_s if sp.arrival_s is None else sp.arrival_s)
+        else:
+            dt = min(now_s - sp.sample_s, self.params.setpoint_extrapolation_s)
+        if dt <= 0.0:
             return reference
-        dt = age_s if not sp.yaw_set else min(age_s, self.params.setpoint_extrapolation_s)
         yaw = math.remainder(reference[5] + reference[6] * dt, math.tau)
         return fast_new(Reference, (*reference[:5], yaw, *reference[6:]))
 

@@ -267,9 +267,12 @@ class Daemon:
         self.bad_sim_frames = 0
         self.attitude_stats = LoopStats("attitude", 1.0 / rates.attitude_hz)
         #: the position loop's runs, where it is slower than the tick (pd at 100 Hz; mpc's replans)
+        #: the position loop's runs, where it is slower than the tick (pd at 100 Hz; mpc's replans),
+        #: at its own divider's period; started again with each pipeline (_record_position_run)
         self.position_stats = LoopStats("position", 1.0 / rates.position_hz, window=1000)
-        self._position_runs = 0  # the pipeline's outer_divider.fired at the last recorded run
-        self._position_last_s: float | None = None  # when that run started (the loop's clock)
+        self._position_divider = None  # the outer_divider position_stats counts
+        self._position_runs = 0  # its ``fired`` at the last recorded run
+        self._position_last_s: float | None = None  # when that run started (None: the loop was off)
         self._ticker: PreciseTicker | None = None
         self.parameters = ParameterService(self)  # PARAM_* messages (flightctl.service.parameters)
         self.log: FlightLog | None = None  # opened by run()
@@ -392,6 +395,10 @@ class Daemon:
         """The tick just flown ran the position loop too: its statistics (lateness and compute
         are the tick's, which carried it; a gap of more than 1.5 of its periods since its last
         run counts the runs it missed)."""
+        if divider is not self._position_divider:  # a new pipeline (controller, rates): its own period
+            self._position_divider = divider
+            self.position_stats = LoopStats("position", divider.period_s, window=1000)
+            self._position_last_s = None
         self._position_runs = divider.fired
         stats, last = self.position_stats, self._position_last_s
         if last is not None and started_s - last > 1.5 * stats.period_s:
@@ -436,12 +443,16 @@ class Daemon:
             self.commander.setpoint_changed = False
             self.pipeline.new_setpoint()  # a decimated position loop (pd's) runs at this tick
         if target is None:
+            self._position_last_s = None  # the position loop is off: no misses until it runs again
+            self.position_stats.pause()
             self.pipeline.reset()
             self.pipeline.lag.reset((0.0, 0.0, 0.0, 0.0))  # the rotors are stopped
             self.attitude_fallback.reset()
             self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
             self._wrench, self._saturated = None, False
         elif isinstance(target, AttitudeTarget):
+            self._position_last_s = None  # (likewise)
+            self.position_stats.pause()
             wrench = self.attitude_fallback.controller.attitude.update(self.now_s, state, target)  # type: ignore[attr-defined]
             speeds, self._saturated = self.pipeline.mixer.rotor_speeds_rad_s(wrench)
             self.rotor_cmd = self.pipeline.lag.update(speeds)
@@ -852,7 +863,7 @@ class Daemon:
         def named_values(m):
             st = self.attitude_stats.summary()
             values = (("att_late99", st["lateness_p99_us"]), ("att_miss", st["misses"]), ("att_cpu99", st["compute_p99_us"]))
-            if self.pipeline.outer_divider is not None:
+            if self.pipeline.outer_divider is not None and self.position_stats.ticks:
                 pos = self.position_stats.summary()
                 values += (("pos_period", pos["period_mean_us"]), ("pos_late99", pos["lateness_p99_us"]),
                            ("pos_miss", pos["misses"]))
@@ -960,7 +971,7 @@ class Daemon:
         beat = asyncio.create_task(self.wall_heartbeat())
         if not o.lockstep:
             # A thread holding the GIL when the timer fires (an off-tick design in the executor)
-            # must hand it over within the ticker's spin lead (0.1 ms), not CPython's 5 ms.
+            # must hand it over within the ticker's spin lead (0.2 ms), not CPython's 5 ms.
             sys.setswitchinterval(0.00005)
             if o.rt_priority:
                 set_realtime_priority(o.rt_priority)  # the loop's thread, which the timerfd wakes; threads started later inherit it

@@ -493,8 +493,6 @@ class ParameterService:
         d._attitude_hz = params.rates.attitude_hz  # the grid of the vehicle clock the lockstep loop ticks on
         d.check_loop_rate()
         d.attitude_stats = LoopStats("attitude", 1.0 / params.rates.attitude_hz)
-        d.position_stats = LoopStats("position", 1.0 / params.rates.position_hz, window=1000)
-        d._position_last_s = None
         if d._ticker is not None:
             d._ticker.stop()
             d._ticker = PreciseTicker(params.rates.attitude_hz, asyncio.get_running_loop(), d.on_realtime_tick,

@@ -76,6 +76,10 @@ class LoopStats:
     def miss(self, count: int = 1) -> None:
         self.misses += count
 
+    def pause(self) -> None:
+        """The loop is off (by design, not late): the next tick starts a new period."""
+        self._last_s = None
+
     @staticmethod
     def _window_of(ring: np.ndarray, count: int) -> np.ndarray:
         """The ``count`` values recorded in ``ring`` (all of it once full), oldest first."""
