@@ -14,7 +14,7 @@ VEL_MASK = 0x09C7  # MAVSDK set_velocity_ned: vx vy vz and yaw
 
 
 def decode(mask, p=(0, 0, 0), v=(0, 0, 0), a=(0, 0, 0), yaw=0.0, yaw_rate=0.0, frame=1, vehicle_yaw=0.0):
-    return edge.reference_from_position_target(frame, mask, p, v, a, yaw, yaw_rate, vehicle_yaw, LIMITS)
+    return edge.position_setpoint_from_message(frame, mask, p, v, a, yaw, yaw_rate, vehicle_yaw, LIMITS).reference
 
 
 def test_mavsdk_position_setpoint_maps_north_east_down_to_enu():

@@ -185,22 +185,6 @@ class PositionSetpoint(NamedTuple):
     free_velocity: tuple[bool, bool, bool] | None = None
 
 
-def reference_from_position_target(
-    frame: int,
-    type_mask: int,
-    position: Vec3,
-    velocity: Vec3,
-    acceleration: Vec3,
-    yaw: float,
-    yaw_rate: float,
-    vehicle_yaw_enu_rad: float,
-    limits: tuple[float, float, float],
-) -> Reference:
-    """:func:`position_setpoint_from_message`'s reference."""
-    return position_setpoint_from_message(frame, type_mask, position, velocity, acceleration, yaw, yaw_rate,
-                                          vehicle_yaw_enu_rad, limits).reference
-
-
 def position_setpoint_from_message(
     frame: int,
     type_mask: int,
