@@ -266,13 +266,11 @@ class Daemon:
         self.sim_steps = 0
         self.bad_sim_frames = 0
         self.attitude_stats = LoopStats("attitude", 1.0 / rates.attitude_hz)
-        #: the position loop's runs, where it is slower than the tick (pd at 100 Hz; mpc's replans)
         #: the position loop's runs, where it is slower than the tick (pd at 100 Hz; mpc's replans),
         #: at its own divider's period; started again with each pipeline (_record_position_run)
         self.position_stats = LoopStats("position", 1.0 / rates.position_hz, window=1000)
         self._position_divider = None  # the outer_divider position_stats counts
         self._position_runs = 0  # its ``fired`` at the last recorded run
-        self._position_last_s: float | None = None  # when that run started (None: the loop was off)
         self._ticker: PreciseTicker | None = None
         self.parameters = ParameterService(self)  # PARAM_* messages (flightctl.service.parameters)
         self.log: FlightLog | None = None  # opened by run()
@@ -398,12 +396,11 @@ class Daemon:
         if divider is not self._position_divider:  # a new pipeline (controller, rates): its own period
             self._position_divider = divider
             self.position_stats = LoopStats("position", divider.period_s, window=1000)
-            self._position_last_s = None
         self._position_runs = divider.fired
-        stats, last = self.position_stats, self._position_last_s
+        stats = self.position_stats
+        last = stats.last_started_s
         if last is not None and started_s - last > 1.5 * stats.period_s:
             stats.miss(round((started_s - last) / stats.period_s) - 1)
-        self._position_last_s = started_s
         stats.record(deadline_s, started_s, compute_s)
 
     def _design_off_tick(self, designer) -> None:
@@ -443,16 +440,14 @@ class Daemon:
             self.commander.setpoint_changed = False
             self.pipeline.new_setpoint()  # a decimated position loop (pd's) runs at this tick
         if target is None:
-            self._position_last_s = None  # the position loop is off: no misses until it runs again
-            self.position_stats.pause()
+            self.position_stats.pause()  # the position loop is off: no misses until it runs again
             self.pipeline.reset()
             self.pipeline.lag.reset((0.0, 0.0, 0.0, 0.0))  # the rotors are stopped
             self.attitude_fallback.reset()
             self.rotor_cmd = (0.0, 0.0, 0.0, 0.0)
             self._wrench, self._saturated = None, False
         elif isinstance(target, AttitudeTarget):
-            self._position_last_s = None  # (likewise)
-            self.position_stats.pause()
+            self.position_stats.pause()  # (likewise)
             wrench = self.attitude_fallback.controller.attitude.update(self.now_s, state, target)  # type: ignore[attr-defined]
             speeds, self._saturated = self.pipeline.mixer.rotor_speeds_rad_s(wrench)
             self.rotor_cmd = self.pipeline.lag.update(speeds)

@@ -80,6 +80,11 @@ class LoopStats:
         """The loop is off (by design, not late): the next tick starts a new period."""
         self._last_s = None
 
+    @property
+    def last_started_s(self) -> float | None:
+        """When the last tick started (None before the first, and after :meth:`pause`)."""
+        return self._last_s
+
     @staticmethod
     def _window_of(ring: np.ndarray, count: int) -> np.ndarray:
         """The ``count`` values recorded in ``ring`` (all of it once full), oldest first."""
