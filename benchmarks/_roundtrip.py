@@ -6,7 +6,7 @@ the same thing in the same run as the stack, so that a real-time factor can be r
 how fast the machine was at the time (its speed moves by up to 2x within a day).
 
 Two processes ping-pong over TCP on loopback, on the event loop the stack runs
-(:func:`sim_bridge.eventloop.loop_factory`): one packs a HIL_SENSOR with pymavlink and
+(:func:`flightctl.mavlink.eventloop.loop_factory`): one packs a HIL_SENSOR with pymavlink and
 sends it, the other parses it with pymavlink and answers with a HIL_ACTUATOR_CONTROLS,
 which the first parses before it sends the next. Neither is pinned to a CPU.
 """
@@ -43,7 +43,7 @@ class _Answer(asyncio.Protocol):
 
 
 def _serve(port: multiprocessing.Queue) -> None:
-    from sim_bridge.eventloop import run
+    from flightctl.mavlink.eventloop import run
 
     async def main() -> None:
         server = await asyncio.get_running_loop().create_server(_Answer, "127.0.0.1", 0)
@@ -79,7 +79,7 @@ class _Ask(asyncio.Protocol):
 
 def round_trip_us() -> float:
     """Median over BATCHES of the mean MAVLink round trip (us) in a batch of ROUND_TRIPS."""
-    from sim_bridge.eventloop import run
+    from flightctl.mavlink.eventloop import run
 
     ctx = multiprocessing.get_context("spawn")
     port: multiprocessing.Queue = ctx.Queue()

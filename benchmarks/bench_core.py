@@ -36,8 +36,8 @@ from _timing import per_call_distribution_us, per_call_us  # noqa: E402
 
 CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
 PACKAGES = ("flightctl", "sim_bridge")
-MODULES = ("flightctl.flight", "flightctl.controllers", "flightctl.params", "flightctl.runner",
-           "flightctl.trajectories", "flightctl.types", "sim_bridge.plant")
+MODULES = ("flightctl.sim.flight", "flightctl.controllers", "flightctl.params", "flightctl.sim.runner",
+           "flightctl.trajectories", "flightctl.core.types", "sim_bridge.plant")
 FLOWN_TICKS = 6000  # the 12 s circle at 500 Hz
 
 

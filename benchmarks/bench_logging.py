@@ -26,7 +26,7 @@ from flightctl.client import Client
 from flightctl.launch import Ports, start_processes, start_stack
 from flightctl.log.process import FlightLog
 from flightctl.log.records import Tick
-from flightctl.types import Reference, VehicleState, Wrench
+from flightctl.core.types import Reference, VehicleState, Wrench
 from pymavlink.dialects.v20 import common as mavlink
 
 TICK_BUDGET_US = 2000.0

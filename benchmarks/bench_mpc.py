@@ -32,7 +32,8 @@ import time
 import numpy as np
 
 from flightctl.controllers import make_controller
-from flightctl.flight import fly, load_setup
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.trajectories import make_trajectory
 
 TAU_S = 0.072

@@ -22,7 +22,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections import Counter
 
 from flightctl.controllers.nmpc import NMPC
-from flightctl.flight import fly, load_setup
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 
 TAU_S = 0.072
 ROUNDS = 2

@@ -84,7 +84,7 @@ def hover(hover_s: float, serve_args: list[str]) -> dict:
 def ticker_alone(seconds: float, fifo: int, bare: bool) -> dict:
     """The precise ticker handing an empty tick to the event loop (or a bare sleep loop)."""
     from flightctl.service.timing import LoopStats, PreciseTicker
-    from sim_bridge import eventloop
+    from flightctl.mavlink import eventloop
 
     if fifo:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))

@@ -28,7 +28,7 @@ from pathlib import Path
 from _roundtrip import round_trip_us  # noqa: E402
 from _timing import run_child  # noqa: E402
 
-from sim_bridge.eventloop import loop_name  # noqa: E402
+from flightctl.mavlink.eventloop import loop_name  # noqa: E402
 
 TARGET_X = 20.0
 

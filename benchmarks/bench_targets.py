@@ -12,7 +12,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from flightctl.flight import fly, load_setup
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import PARAMS_DIR
 
 CONFIGS = (

@@ -29,15 +29,21 @@ import scipy.linalg
 from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
-from flightctl.controllers.tvlqr import TVLQR, TVLQRDesign, discretize, linearize, riccati_recursion
-from flightctl.flight import DEFAULT_DURATION_S, build_pipeline, fly, load_setup
-from flightctl.mixer import Mixer
-from flightctl.pipeline import ControlPipeline, MotorLagCompensator
-from flightctl.runner import simulate
+from flightctl.controllers.tvlqr import TVLQR, TVLQRDesign
+from flightctl.models.discretization import discretize
+from flightctl.models.dynamics import linearize
+from flightctl.models.riccati import riccati_recursion
+from flightctl.sim.flight import DEFAULT_DURATION_S, fly
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.params import load_setup
+from flightctl.controllers.mixer import Mixer
+from flightctl.controllers.pipeline import ControlPipeline
+from flightctl.controllers.motor_lag import MotorLagCompensator
+from flightctl.sim.runner import simulate
 from flightctl.trajectories import make_trajectory
-from flightctl.types import VehicleState
+from flightctl.core.types import VehicleState
 from sim_bridge.plant import Quadrotor
-from sim_bridge.rotation import quat_from_euler
+from flightctl.core.rotation import quat_from_euler
 
 REPEATS = 5
 CASES = (("circle", "constant"), ("circle", "quintic"), ("diamond", "constant"))

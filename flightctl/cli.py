@@ -26,20 +26,33 @@ import math  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 
-from sim_bridge.argtypes import finite_float, host_port, port, positive_float  # noqa: E402
-from sim_bridge.paramfile import ParamError  # noqa: E402
+from flightctl.core.argtypes import finite_float, host_port, port, positive_float  # noqa: E402
+from flightctl.core.paramfile import ParamError  # noqa: E402
+
+#: What ``flightctl --help`` says first, in plain words.
+DESCRIPTION = (
+    "MAVLink offboard flight control for a Crazyflie-class quadrotor, with a bundled simulator. "
+    "'flightctl demo' flies a circle over MAVLink and draws it; 'flightctl sim' starts the simulator "
+    "and the daemon on PX4 SITL's ports for QGroundControl, MAVProxy or a MAVSDK script; 'flightctl fly' "
+    "flies one trajectory in-process; 'flightctl compare' flies every controller on every scenario."
+)
+EPILOG = (
+    "Ctrl-C stops 'flightctl sim' cleanly (exit 0); any other command it interrupts exits 130 after "
+    "stopping what it started."
+)
 
 #: Exit status of a command interrupted by Ctrl-C (128 + SIGINT).
 EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flightctl.controllers import CONTROLLERS, SETPOINT_CONTROLLERS
+    from flightctl.controllers.registry import controller_names
     from flightctl.params import DEFAULT_GAINS_PATH
     from flightctl.trajectories import PROFILES, TRAJECTORIES
-    from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH
+    from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH
 
-    parser = argparse.ArgumentParser(prog="flightctl", description=__doc__)
+    CONTROLLERS = SETPOINT_CONTROLLERS = controller_names()  # noqa: N806 - the registry's rows, now
+    parser = argparse.ArgumentParser(prog="flightctl", description=DESCRIPTION, epilog=EPILOG)
     sub = parser.add_subparsers(dest="command", required=True)
 
     fly = sub.add_parser(
@@ -108,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="fly every controller on every scenario in parallel and write report.md, report.json and figures",
         description="Hover from 0.5 m and 2 m offsets, the circle (constant, quintic), the diamond, the DDP "
-        "obstacle course, and on the circle: mass +20 %%, motor time constant 0.072 s, a gust. Deterministic.",
+        "obstacle course, and on the circle: mass +20 %, motor time constant 0.072 s, a gust. Deterministic.",
     )
     compare.add_argument("--out", default="out/compare", metavar="DIR", help="report directory (default out/compare)")
     compare.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS), metavar="NAME",
@@ -251,7 +264,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_plan(args: argparse.Namespace) -> int:
     from flightctl.planning import DEFAULT_SCENARIO_PATH, load_scenario, plan
     from flightctl.planning.export import write_plan
-    from sim_bridge.airframe import load_airframe
+    from flightctl.core.airframe import load_airframe
 
     airframe = load_airframe(args.airframe)
     scenario = load_scenario(args.scenario or DEFAULT_SCENARIO_PATH, airframe)
@@ -280,7 +293,7 @@ def _rt_priority(text: str) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from flightctl.flight import load_setup
+    from flightctl.params import load_setup
     from flightctl.service.commander import ServiceParams
     from flightctl.service.daemon import ServeOptions, serve
 
@@ -325,8 +338,8 @@ def _cmd_params(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from flightctl.compare import SCENARIO_NAMES, SCENARIOS, run_compare
-    from flightctl.controllers import CONTROLLERS
+    from flightctl.sim.compare import SCENARIO_NAMES, SCENARIOS, run_compare
+    from flightctl.controllers.registry import controller_names
 
     names = args.scenarios or list(SCENARIO_NAMES)
     unknown = [n for n in names if n not in SCENARIO_NAMES]
@@ -336,7 +349,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise ValueError(f"--jobs must be at least 1 (got {args.jobs})")
     scenarios = [s for s in SCENARIOS if s.name in names]
     command = "flightctl compare" + ("" if args.scenarios is None else " --scenarios " + " ".join(names)) + (
-        "" if args.controllers == list(CONTROLLERS) else " --controllers " + " ".join(args.controllers))
+        "" if args.controllers == list(controller_names()) else " --controllers " + " ".join(args.controllers))
     outcomes = run_compare(args.out, args.controllers, scenarios, jobs=args.jobs, gains_path=args.gains,
                            figures=args.figures, progress=args.progress, command=command)
     failed = [o for o in outcomes.values() if o.error is not None]
@@ -370,7 +383,8 @@ def _cmd_log(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from flightctl.flight import fly, load_setup
+    from flightctl.sim.flight import fly
+    from flightctl.params import load_setup
 
     setup = load_setup(args.airframe, args.gains, args.overrides)
     result = fly(

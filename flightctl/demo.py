@@ -22,7 +22,7 @@ from flightctl.client import Client
 from flightctl.figures import FlightArrays
 from flightctl.launch import start_stack
 from flightctl.trajectories import make_trajectory
-from sim_bridge.frames import world_vector
+from flightctl.core.frames import world_vector
 
 ARM, TAKEOFF, LAND, SET_MODE = 400, 22, 21, 176
 #: SET_POSITION_TARGET_LOCAL_NED: position, velocity, acceleration and yaw used; yaw rate ignored.

@@ -16,7 +16,7 @@ The input is duck-typed: any object with the attributes ``t_s`` (N,), ``position
 (N, 3), ``velocity_m_s`` (N, 3), ``ref_position_m`` (N, 3), ``ref_velocity_m_s`` (N, 3),
 ``rotor_speed_cmd_rad_s`` (N, 4), ``controller`` and ``trajectory`` (str). World frame z
 up, metres, seconds. Reference arrays may hold NaN (a velocity-only reference has no
-position, see :mod:`flightctl.types`); NaN samples are drawn as gaps.
+position, see :mod:`flightctl.core.types`); NaN samples are drawn as gaps.
 
 Matplotlib is imported lazily inside the functions, so importing this module is cheap,
 and no pyplot (global) state is used: figures are :class:`matplotlib.figure.Figure`
@@ -51,7 +51,7 @@ _MOTOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 @dataclass
 class FlightArrays:
     """The histories the figures draw, as a plain record (a flight log's, a demo's, a
-    comparison worker's); :class:`flightctl.runner.FlightResult` has the same attributes."""
+    comparison worker's); :class:`flightctl.sim.runner.FlightResult` has the same attributes."""
 
     controller: str
     trajectory: str

@@ -20,8 +20,9 @@ from flightctl.controllers.mpc import MPCSettings
 from flightctl.controllers.nmpc import SOLVERS as NMPC_SOLVERS
 from flightctl.controllers.nmpc import NMPCSettings
 from flightctl.controllers.pd import AttitudeGains, PositionGains
-from sim_bridge.airframe import PARAMS_DIR
-from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
+from flightctl.core.paramfile import PARAMS_DIR
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, Airframe, airframe_from_mapping
+from flightctl.core.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
 
 DEFAULT_GAINS_PATH = PARAMS_DIR / "gains.yaml"
 #: Optional top-level keys of a gains file that only ``flightctl serve`` reads (``controller:``
@@ -276,3 +277,34 @@ def load_flight_params(path: str | Path = DEFAULT_GAINS_PATH, overrides: Iterabl
 
 
 __all__ = ["FlightParams", "LQRWeights", "ParamError", "Rates", "load_flight_params"]
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Validated inputs of a flight: the airframe model, the flight parameters."""
+
+    airframe: Airframe
+    params: FlightParams
+
+
+def load_setup(
+    airframe_path: str | Path = DEFAULT_AIRFRAME_PATH,
+    gains_path: str | Path = DEFAULT_GAINS_PATH,
+    overrides: Iterable[str] = (),
+) -> Setup:
+    """Load both parameter files; each ``key=value`` override goes to the file that has the key."""
+    airframe_data = load_yaml_mapping(airframe_path)
+    gains_data = load_yaml_mapping(gains_path)
+    airframe_overrides, gains_overrides = [], []
+    for item in overrides:
+        top = item.partition("=")[0].strip().split(".")[0]
+        if top in airframe_data:
+            airframe_overrides.append(item)
+        elif top in gains_data:
+            gains_overrides.append(item)
+        else:
+            known = ", ".join(sorted(map(str, [*airframe_data, *gains_data])))
+            raise ParamError("--set", top, f"no such parameter in {airframe_path} or {gains_path} (known: {known})")
+    airframe = airframe_from_mapping(apply_overrides(airframe_data, airframe_overrides, str(airframe_path)), str(airframe_path))
+    params = flight_params_from_mapping(apply_overrides(gains_data, gains_overrides, str(gains_path)), str(gains_path))
+    return Setup(airframe, params)

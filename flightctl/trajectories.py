@@ -1,10 +1,10 @@
 """Reference trajectories: flat outputs (position and four derivatives, yaw) versus time.
 
-Frames and units follow :mod:`sim_bridge.rotation`: world z up, SI units, ``Vec3`` a
+Frames and units follow :mod:`flightctl.core.rotation`: world z up, SI units, ``Vec3`` a
 tuple of three floats. Everything here is pure math in plain Python floats (no numpy, no
 I/O) because :meth:`reference` is called on every control tick (500 Hz in a simulation
 running at up to 50x real time). Constant states are built once and returned as the same
-immutable :class:`~flightctl.types.Reference`, so holding costs no allocation.
+immutable :class:`~flightctl.core.types.Reference`, so holding costs no allocation.
 
 Common time conventions, for every trajectory:
 
@@ -24,10 +24,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
-from flightctl.types import ZERO3, Reference, fast_new
-from sim_bridge.rotation import Vec3
+from flightctl.core.types import ZERO3, Reference, Trajectory, fast_new
+from flightctl.core.rotation import Vec3
 
 __all__ = [
     "PROFILES",
@@ -46,20 +45,6 @@ PROFILES = ("constant", "quintic")
 
 _TWO_PI = 2.0 * math.pi
 _SQRT2 = math.sqrt(2.0)
-
-
-@runtime_checkable
-class Trajectory(Protocol):
-    """Anything that yields a :class:`Reference` for a time since start."""
-
-    @property
-    def duration_s(self) -> float:
-        """Time after which the reference holds still (runs may last longer)."""
-        ...
-
-    def reference(self, t_s: float) -> Reference:
-        """Flat-output reference at ``t_s`` seconds since the trajectory started."""
-        ...
 
 
 def quintic(u: float) -> tuple[float, float, float, float, float]:
@@ -240,7 +225,7 @@ class Circle:
         b3 = w3 - w1s * w1
         a4 = w1s * w1s - 3.0 * w2 * w2 - 4.0 * w1 * w3
         b4 = w4 - 6.0 * w1s * w2
-        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.types)
+        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.core.types)
             (rc, rs, z0 * s0),
             (-w1 * rs, w1 * rc, z1 * s1),
             (a2 * rc - w2 * rs, a2 * rs + w2 * rc, z2 * s2),
@@ -319,7 +304,7 @@ class Diamond:
         s2 = 60.0 * u * (1.0 + u * (-3.0 + 2.0 * u)) * i2
         s3 = (60.0 + u * (-360.0 + 360.0 * u)) * i3
         s4 = (-360.0 + 720.0 * u) * i4
-        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.types)
+        return fast_new(Reference, (  # Reference(...) at half the cost (flightctl.core.types)
             (px + s0 * dx, py + s0 * dy, pz + s0 * dz),
             (s1 * dx, s1 * dy, s1 * dz),
             (s2 * dx, s2 * dy, s2 * dz),

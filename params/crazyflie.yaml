@@ -1,5 +1,5 @@
 # Crazyflie 2.x airframe (SI units; body frame FLU: x forward, y left, z up).
-# Every constant carries its source. Loaded and validated by sim_bridge.airframe.load_airframe.
+# Every constant carries its source. Loaded and validated by flightctl.core.airframe.load_airframe.
 
 mass_kg: 0.030                    # seed 001 table 1 (m = 0.03 kg)
 arm_length_m: 0.046               # seed 001 table 1 (l = 0.046 m); crazyflie-firmware ARM_LENGTH 0.046

@@ -10,7 +10,7 @@ rates_hz:
 tilt_max_deg: 35.0     # tilt cone for the position loops (PX4 MPC_TILTMAX_AIR default 45; tighter for a 30 g vehicle)
 
 motor_lag_compensation:
-  # Lead through an internal first-order motor model (flightctl.pipeline.MotorLagCompensator):
+  # Lead through an internal first-order motor model (flightctl.controllers.pipeline.MotorLagCompensator):
   # the rotors approach a new command with this time constant instead of the motor's own.
   # 0 disables. Ineffective (pass-through) when the airframe's motor is already faster.
   effective_time_constant_s: 0.015

@@ -1,7 +1,7 @@
 """One lockstep exchange of the simulator in one compiled call.
 
 Each lockstep exchange is the same four stages: decode the autopilot's HIL_ACTUATOR_CONTROLS
-(:func:`sim_bridge.wire.actuator_controls`), turn its controls into rotor speed commands
+(:func:`flightctl.mavlink.wire.actuator_controls`), turn its controls into rotor speed commands
 (:meth:`Simulator.apply_controls <sim_bridge.server.Simulator.apply_controls>`), step the
 plant to the next sensor step (:func:`sim_bridge.plant.run_steps`) and pack that step's
 HIL_SENSOR and ODOMETRY (:func:`sim_bridge.sensors.sensor_frames`). Called one by one from
@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import math
 
-from sim_bridge.jit import kernel
+from flightctl.core.jit import kernel
 from sim_bridge.plant import run_steps
 from sim_bridge.sensors import sensor_frames
-from sim_bridge.wire import actuator_controls
+from flightctl.mavlink.wire import actuator_controls
 
 #: exchange's results, by index in its ``result`` array
 TAKEN, EXIT_CODE, ON_GROUND, FRAME_BYTES, NONFINITE = 0, 1, 2, 3, 4

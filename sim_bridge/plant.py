@@ -1,6 +1,6 @@
 """The quadrotor plant: full nonlinear rigid-body dynamics, pure math, no I/O.
 
-State (world frame z up, body frame FLU, see :mod:`sim_bridge.rotation`):
+State (world frame z up, body frame FLU, see :mod:`flightctl.core.rotation`):
 position, velocity, attitude quaternion (body to world), body rates, and the four rotor
 speeds behind a first-order motor lag. Forces: per-rotor thrust ``k_f w^2`` along body z,
 gravity, optional linear drag against the air (wind). Torques: rotor thrust moments and
@@ -21,9 +21,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim_bridge.airframe import Airframe
-from sim_bridge.jit import kernel
-from sim_bridge.rotation import IDENTITY_Q, Quat, Vec3
+from flightctl.core.airframe import Airframe
+from flightctl.core.jit import kernel
+from flightctl.core.rotation import IDENTITY_Q, Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
@@ -286,7 +286,7 @@ class SafetyLimits:
 class Quadrotor:
     """Rigid-body quadrotor integrated with fixed-step RK4.
 
-    >>> from sim_bridge.airframe import load_airframe, DEFAULT_AIRFRAME_PATH
+    >>> from flightctl.core.airframe import load_airframe, DEFAULT_AIRFRAME_PATH
     >>> quad = Quadrotor(load_airframe(DEFAULT_AIRFRAME_PATH))
     >>> quad.step((quad.airframe.hover_rotor_speed_rad_s,) * 4)
     <ExitStatus.RUNNING: 'running'>

@@ -1,8 +1,8 @@
 """What the simulated vehicle's sensors read: plant state in, MAVLink field values out.
 
-Pure math, no I/O. Inputs follow :mod:`sim_bridge.rotation` (world ENU z up, body FLU,
+Pure math, no I/O. Inputs follow :mod:`flightctl.core.rotation` (world ENU z up, body FLU,
 quaternion body to world); outputs are in MAVLink's NED / FRD, converted only through
-:mod:`sim_bridge.frames`. Each ``*_fields`` function returns a NamedTuple whose fields are
+:mod:`flightctl.core.frames`. Each ``*_fields`` function returns a NamedTuple whose fields are
 the arguments of the matching pymavlink ``*_encode`` method after ``time_usec``, in order,
 so the caller writes ``mav.hil_sensor_encode(time_usec, *hil_sensor_fields(...))``.
 
@@ -21,12 +21,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim_bridge import wire
-from sim_bridge.frames import attitude_ned_from_enu, body_vector, swap_attitude, world_vector
-from sim_bridge.jit import kernel
+from flightctl.mavlink import wire
+from flightctl.core.frames import attitude_ned_from_enu, body_vector, swap_attitude, world_vector
+from flightctl.core.jit import kernel
 from sim_bridge.plant import PlantState, Quadrotor, Wind, specific_force
-from sim_bridge.rotation import Quat, Vec3, quat_conjugate, rotate
-from sim_bridge.wire import pack_frame
+from flightctl.core.rotation import Quat, Vec3, quat_conjugate, rotate
+from flightctl.mavlink.wire import pack_frame
 
 #: Earth magnetic field in NED (gauss): 0.21 G north, 0.42 G down (about Zurich, PX4's SITL home).
 EARTH_FIELD_NED_GAUSS: Vec3 = (0.21, 0.0, 0.42)
@@ -287,11 +287,11 @@ def sensor_step_values(x, on_ground, k, c, values, time_usec):
     :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values``
     (:attr:`SensorStep.values`; ``c`` is :attr:`SensorStep.constants`): what
     :func:`hil_sensor_fields` and :func:`odometry_fields` give, written out, exactly (a zero may
-    differ in sign, as :func:`~sim_bridge.frames.swap_attitude`'s does; tests/test_wire.py).
+    differ in sign, as :func:`~flightctl.core.frames.swap_attitude`'s does; tests/test_wire.py).
 
-    The frame changes of :mod:`sim_bridge.frames` are the fixed signs and permutations they
+    The frame changes of :mod:`flightctl.core.frames` are the fixed signs and permutations they
     are (``q_NED_FRD = q_ENU_NED q_ENU_FLU q_FLU_FRD`` is a constant linear map of the four
-    components, :func:`~sim_bridge.frames.swap_attitude`), the rotations the rows of ``R(q)``.
+    components, :func:`~flightctl.core.frames.swap_attitude`), the rotations the rows of ``R(q)``.
     """
     px, py, pz, vx, vy, vz = x[0], x[1], x[2], x[3], x[4], x[5]
     w, qx, qy, qz, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11], x[12]
@@ -331,7 +331,7 @@ def sensor_step_values(x, on_ground, k, c, values, time_usec):
         " int64[:, ::1], int64, int64, int64, uint8[::1])")
 def sensor_frames(x, on_ground, k, c, values, time_usec, sensor_layout, odometry_layout, seq, sysid, compid, out):
     """One sensor step's HIL_SENSOR and ODOMETRY frames (sequence numbers ``seq``, ``seq + 1``)
-    into ``out``: :func:`sensor_step_values`, then :func:`~sim_bridge.wire.pack_frame` for
+    into ``out``: :func:`sensor_step_values`, then :func:`~flightctl.mavlink.wire.pack_frame` for
     each; returns their length in bytes."""
     sensor_step_values(x, on_ground, k, c, values, time_usec)
     end = pack_frame(values, HIL_SENSOR_VALUES, sensor_layout, time_usec, seq, sysid, compid, out, 0)

@@ -15,7 +15,7 @@ import yaml
 
 from flightctl.cli import main
 from flightctl.params import DEFAULT_GAINS_PATH
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from flightctl.compare import SCENARIOS, fly_scenario, run_compare
+from flightctl.sim.compare import SCENARIOS, fly_scenario, run_compare
 
 BY_NAME = {s.name: s for s in SCENARIOS}
 

@@ -1,7 +1,7 @@
 """Tests for the controllers' shared math (flightctl.controllers.base), the motor-lag
 compensator, the integral wrapper and the three controllers' one-tick behaviour.
 
-Conventions (sim_bridge.rotation): world z up, body FLU, q = (w, x, y, z) body to world,
+Conventions (flightctl.core.rotation): world z up, body FLU, q = (w, x, y, z) body to world,
 Z-Y-X Euler angles. Everything here is pure math or a handful of controller ticks; the
 closed-loop flights live in tests/test_flight.py.
 """
@@ -25,11 +25,12 @@ from flightctl.controllers.base import (
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.luukkonen import LuukkonenPD
 from flightctl.controllers.pd import CascadedPD
-from flightctl.flight import build_pipeline, load_setup
-from flightctl.pipeline import MotorLagCompensator
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.params import load_setup
+from flightctl.controllers.motor_lag import MotorLagCompensator
 from flightctl.trajectories import make_trajectory
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.rotation import (
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.rotation import (
     IDENTITY_Q,
     quat_from_euler,
     quat_multiply,
@@ -594,7 +595,7 @@ def test_every_controller_builds_without_a_trajectory_as_the_service_builds_it()
 @pytest.mark.parametrize("rpy", [(0.3, -0.2, 1.0), (-1.2, 0.7, -2.5), (0.0, 0.0, 3.1)])
 def test_euler_angles_of_axes_match_the_quaternion_route(rpy):
     from flightctl.controllers.base import euler_angles_of_axes
-    from sim_bridge.rotation import quat_to_matrix
+    from flightctl.core.rotation import quat_to_matrix
 
     r = quat_to_matrix(quat_from_euler(*rpy))
     b1, b2, b3 = ((r[0][0], r[1][0], r[2][0]), (r[0][1], r[1][1], r[2][1]), (r[0][2], r[1][2], r[2][2]))
@@ -606,11 +607,12 @@ def test_euler_angles_of_axes_match_the_quaternion_route(rpy):
 def test_every_setpoint_controller_recovers_an_offset_at_any_heading(name, yaw_rad):
     """A hover setpoint at a heading other than east (ENU yaw 0): MAVLink's yaw 0 faces north,
     ENU 90 degrees. The hover LQR, designed at yaw 0, once flew away there (21 m in 5 s)."""
-    from flightctl.flight import build_pipeline, load_setup
-    from flightctl.runner import simulate
+    from flightctl.controllers.pipeline import build_pipeline
+    from flightctl.params import load_setup
+    from flightctl.sim.runner import simulate
     from flightctl.trajectories import Hover
     from sim_bridge.plant import Quadrotor
-    from sim_bridge.rotation import quat_from_euler
+    from flightctl.core.rotation import quat_from_euler
 
     setup = load_setup()
     plant = Quadrotor(setup.airframe, dt_s=1.0 / setup.params.rates.physics_hz)
@@ -634,9 +636,10 @@ def test_every_service_controller_flies_a_yaw_rate_setpoint(name):
     import importlib.util
     import math
 
-    from flightctl.flight import build_pipeline, load_setup
+    from flightctl.controllers.pipeline import build_pipeline
+    from flightctl.params import load_setup
     from sim_bridge.plant import Quadrotor
-    from sim_bridge.rotation import quat_to_euler
+    from flightctl.core.rotation import quat_to_euler
 
     if name == "nmpc" and importlib.util.find_spec("casadi") is None:
         pytest.skip("CasADi (the nmpc extra) is not installed")

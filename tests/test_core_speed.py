@@ -1,7 +1,7 @@
 """The fast forms of the flight core's hot paths against the forms they replace, to the bit.
 
 benchmarks/bench_core.py's targets were met by compiling the plant's RK4 step and the LQR
-tick with numba (sim_bridge.jit: no fastmath, IEEE operations in source order), by writing
+tick with numba (flightctl.core.jit: no fastmath, IEEE operations in source order), by writing
 calls out (the RK4 stages, the flat reference state, the mixer's fast path), by skipping
 work whose result is known exactly (cos and sin of yaw 0) and by building NamedTuples with
 ``tuple.__new__``. Each claims the same floating-point result as the form it replaced;
@@ -18,10 +18,10 @@ import pytest
 
 from flightctl.controllers.base import desired_axes, euler_angles_of_axes, euler_rates, jerk_body_rates
 from flightctl.controllers.lqr import flat_reference_state
-from flightctl.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
-from sim_bridge.airframe import Airframe
+from flightctl.core.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
+from flightctl.core.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, Wind, rigid_body, rotor_wrench
-from sim_bridge.rotation import wrap_pi
+from flightctl.core.rotation import wrap_pi
 
 
 def _interpreted(kernel):
@@ -131,7 +131,7 @@ def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers
 
 def test_lqr_compiled_angle_wrap_equals_wrap_pi():
     # The LQR's kernels wrap angle errors with their own compiled wrap_pi (numba's float
-    # modulo); against sim_bridge.rotation.wrap_pi at the edges of each branch and beyond.
+    # modulo); against flightctl.core.rotation.wrap_pi at the edges of each branch and beyond.
     from flightctl.controllers.kernels import wrap_pi as compiled_wrap_pi
 
     rnd = random.Random(13)
@@ -177,7 +177,7 @@ def test_luukkonen_compiled_tick_equals_its_source_interpreted_to_the_bit(mode):
 
 
 def test_lqr_compiled_tick_equals_its_source_interpreted_to_the_bit():
-    # lqr_wrench is numba-compiled (sim_bridge.jit, no fastmath); py_func is the same lines
+    # lqr_wrench is numba-compiled (flightctl.core.jit, no fastmath); py_func is the same lines
     # run by CPython. Random states (tumbling, inverted, far from the reference) and
     # references with and without position and velocity, through both K products.
     from flightctl.controllers.lqr import LQR, lqr_wrench

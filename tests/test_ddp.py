@@ -18,12 +18,13 @@ import yaml
 
 from flightctl.cli import main
 from flightctl.controllers import CONTROLLERS
-from flightctl.controllers.tvlqr import sample_flat_outputs
-from flightctl.flight import fly, load_setup
+from flightctl.models.flatness import sample_flat_outputs
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.planning import DEFAULT_SCENARIO_PATH, PlanningError, default_plan, load_scenario, plan, resimulate
 from flightctl.planning.ddp import PlannedTrajectory, _initial_snap, chain_matrices, clearance_m, solve_ddp
 from flightctl.trajectories import Trajectory, make_trajectory
-from sim_bridge.paramfile import ParamError
+from flightctl.core.paramfile import ParamError
 
 SETUP = load_setup()
 AF = SETUP.airframe

@@ -5,8 +5,8 @@ import math
 import pytest
 
 from flightctl.service import edge
-from sim_bridge.frames import attitude_ned_from_enu
-from sim_bridge.rotation import quat_from_euler
+from flightctl.core.frames import attitude_ned_from_enu
+from flightctl.core.rotation import quat_from_euler
 
 LIMITS = (100.0, 5.0, 15.0)
 POS_MASK = 0x09F8  # MAVSDK set_position_ned: x y z and yaw
@@ -106,7 +106,7 @@ def test_state_from_odometry_round_trips_a_tilted_moving_vehicle():
     assert state.body_rate_rad_s == (0.1, -0.2, -0.3)
     assert state.attitude_q == pytest.approx(q_enu, abs=1e-12)
     # forward in FLU, rotated into ENU, is the same world direction
-    from sim_bridge.rotation import rotate
+    from flightctl.core.rotation import rotate
 
     assert state.velocity_m_s == pytest.approx(rotate(q_enu, (1.0, 0.0, 0.0)), abs=1e-12)
 
@@ -138,7 +138,7 @@ def _odometry_state(x, y, z, q, v_frd, rates_frd):
 
 def test_the_compiled_odometry_state_is_the_composition_to_the_bit():
     """edge.odometry_state (the daemon's every sensor step, compiled) against
-    state_from_odometry (the frame changes of sim_bridge.frames composed), on random
+    state_from_odometry (the frame changes of flightctl.core.frames composed), on random
     un-normalised quaternions of both signs; a zero or NaN quaternion is refused alike."""
     import random
 
@@ -158,7 +158,7 @@ def test_the_compiled_odometry_state_is_the_composition_to_the_bit():
 
 def _sim_step_bytes(seq: int, rng, q=None, state_due: bool = False) -> bytes:
     """A simulator step as sim_bridge sends it: HIL_SENSOR, ODOMETRY [, HIL_STATE_QUATERNION]."""
-    from sim_bridge import wire
+    from flightctl.mavlink import wire
 
     t = rng.randrange(2**40)
     f = lambda: rng.uniform(-5.0, 5.0)  # noqa: E731
@@ -174,7 +174,7 @@ def _sim_step_bytes(seq: int, rng, q=None, state_due: bool = False) -> bytes:
 
 def _parsed_state(data: bytes):
     """What the daemon's general path makes of the bytes: FrameReader, then odometry_state."""
-    from sim_bridge.server import FrameReader
+    from flightctl.mavlink.framing import FrameReader
 
     states = []
     for msg in FrameReader(skip_ids=edge.SIM_IGNORED_IDS).feed(data):
@@ -214,7 +214,7 @@ def test_the_compiled_path_reads_truncated_payloads_and_any_time_as_the_parser_d
     ODOMETRY whose last non-zero byte is the low byte of a subnormal yaw rate, with every later
     field zero, reads the same on both paths; so does a time_usec beyond 2^53 (exact, not
     rounded through a float)."""
-    from sim_bridge import wire
+    from flightctl.mavlink import wire
 
     tiny = 3.6e-43  # a subnormal float32 whose upper three bytes are zero
     for t in (2**53 + 1, 2**64 - 1, 7):
@@ -260,7 +260,7 @@ def test_the_compiled_actuator_frame_is_the_codecs_frame():
 
     import numpy as np
 
-    from sim_bridge import wire
+    from flightctl.mavlink import wire
 
     rng = random.Random(6)
     values, out = edge.actuator_values(), np.zeros(edge.ACTUATOR_FRAME_BYTES, dtype=np.uint8)

@@ -1,4 +1,4 @@
-"""sim_bridge.eventloop: uvloop when installed (the lockstep round trip's event-loop turns),
+"""flightctl.mavlink.eventloop: uvloop when installed (the lockstep round trip's event-loop turns),
 asyncio's own loop on request, and timer delays rounded up to a whole millisecond."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import asyncio
 
 import pytest
 
-from sim_bridge import eventloop
+from flightctl.mavlink import eventloop
 
 
 async def _loop_module() -> str:
@@ -48,7 +48,7 @@ def test_freezing_the_startup_heap_makes_a_full_collection_cheap():
 
     code = (
         "import gc, json, time\n"
-        "from flightctl.flight import build_pipeline, load_setup\n"
+        "from flightctl.sim.flight import build_pipeline, load_setup\n"
         "import flightctl.service.daemon, flightctl.log.process\n"
         "from sim_bridge import eventloop\n"
         "s = load_setup(); p = build_pipeline('lqr', s.airframe, s.params)\n"

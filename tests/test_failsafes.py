@@ -29,7 +29,7 @@ from flightctl.service.commander import (
     ServiceParams,
 )
 from flightctl.service.parameters import ParameterStore
-from flightctl.types import Reference, VehicleState
+from flightctl.core.types import Reference, VehicleState
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -381,7 +381,7 @@ def test_a_failsafe_mode_is_flagged_until_a_command_takes_over():
 
 
 def test_failsafe_parameters_have_px4_names_defaults_and_ranges():
-    from flightctl.flight import load_setup
+    from flightctl.params import load_setup
 
     store = ParameterStore(load_setup(), ServiceParams(), "pd")
     assert {n: store.get(n) for n in ("COM_DL_LOSS_T", "NAV_DLL_ACT", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST",

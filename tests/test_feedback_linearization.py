@@ -2,7 +2,7 @@
 the pole-placement design, the one-tick math checked against independent derivations, the
 singularity guard, the parameters, and closed-loop flights on the nonlinear plant.
 
-Conventions (sim_bridge.rotation): world z up, body FLU, q = (w, x, y, z) body to world.
+Conventions (flightctl.core.rotation): world z up, body FLU, q = (w, x, y, z) body to world.
 
 Flights go through ``flight.fly("feedback-linearization", ...)``, so they fly exactly what
 ``make_controller`` builds from params/gains.yaml (z integral included). Bounds are measured
@@ -36,12 +36,14 @@ from flightctl.controllers.feedback_linearization import (
     lagged_closed_loop_poles,
     polynomial_coefficients,
 )
-from flightctl.flight import build_pipeline, fly, load_setup
-from flightctl.runner import simulate
-from flightctl.types import Reference, VehicleState
-from sim_bridge.paramfile import ParamError
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
+from flightctl.sim.runner import simulate
+from flightctl.core.types import Reference, VehicleState
+from flightctl.core.paramfile import ParamError
 from sim_bridge.plant import Quadrotor
-from sim_bridge.rotation import IDENTITY_Q, quat_from_euler, quat_to_euler, quat_to_matrix, tilt_rad
+from flightctl.core.rotation import IDENTITY_Q, quat_from_euler, quat_to_euler, quat_to_matrix, tilt_rad
 
 NAME = "feedback-linearization"
 MOTOR_TAUS_S = (0.005, 0.072)  # both ends of the public Crazyflie motor models

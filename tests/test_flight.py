@@ -14,11 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from flightctl.design import cascaded_pd_xy_polynomial
-from flightctl.flight import fly, load_setup
+from flightctl.controllers.pd import cascaded_pd_xy_polynomial
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import PARAMS_DIR
 from sim_bridge.plant import Wind
-from sim_bridge.rotation import quat_from_euler
+from flightctl.core.rotation import quat_from_euler
 
 CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
 MOTOR_TAUS_S = (0.005, 0.072)  # both ends of the public Crazyflie motor models

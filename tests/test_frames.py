@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.frames import (
+from flightctl.core.frames import (
     attitude_enu_from_ned,
     attitude_ned_from_enu,
     body_vector,
@@ -14,7 +14,7 @@ from sim_bridge.frames import (
     yaw_enu_from_ned,
     yaw_ned_from_enu,
 )
-from sim_bridge.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
+from flightctl.core.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
 
 TOL = 1e-12  # exact 180-degree rotations: only rounding
 

@@ -1,7 +1,7 @@
 """The geometric SE(3) controller (flightctl.controllers.geometric): one-tick math and
 closed-loop flights on the nonlinear plant.
 
-Conventions (sim_bridge.rotation): world z up, body FLU, q = (w, x, y, z) body to world.
+Conventions (flightctl.core.rotation): world z up, body FLU, q = (w, x, y, z) body to world.
 
 The flights build the pipeline here (the controller is not registered by name yet) the way
 ``flight.build_pipeline`` will once it is: ``make_controller`` wraps every controller in the
@@ -21,14 +21,16 @@ import pytest
 from flightctl.controllers.base import jerk_body_rates, thrust_vector_attitude
 from flightctl.controllers.geometric import DEFAULT_GAINS, GeometricGains, GeometricSE3, so3_error
 from flightctl.controllers.integral import IntegralAction
-from flightctl.flight import DEFAULT_DURATION_S, load_setup
-from flightctl.mixer import Mixer
-from flightctl.pipeline import ControlPipeline, MotorLagCompensator
-from flightctl.runner import FlightResult, simulate
+from flightctl.sim.flight import DEFAULT_DURATION_S
+from flightctl.params import load_setup
+from flightctl.controllers.mixer import Mixer
+from flightctl.controllers.pipeline import ControlPipeline
+from flightctl.controllers.motor_lag import MotorLagCompensator
+from flightctl.sim.runner import FlightResult, simulate
 from flightctl.trajectories import make_trajectory
-from flightctl.types import Reference, VehicleState
+from flightctl.core.types import Reference, VehicleState
 from sim_bridge.plant import Quadrotor
-from sim_bridge.rotation import IDENTITY_Q, quat_from_euler, quat_multiply, quat_to_matrix
+from flightctl.core.rotation import IDENTITY_Q, quat_from_euler, quat_multiply, quat_to_matrix
 
 MOTOR_TAUS_S = (0.005, 0.072)  # both ends of the public Crazyflie motor models
 EXACT_TOL = 1e-12  # a few ulp of O(1) float arithmetic

@@ -1,11 +1,11 @@
-"""sim_bridge.jit.kernel: numba's compile with its on-disk cache, and without it when numba
+"""flightctl.core.jit.kernel: numba's compile with its on-disk cache, and without it when numba
 cannot cache (a read-only install run without a writable home or NUMBA_CACHE_DIR)."""
 
 from __future__ import annotations
 
 import pytest
 
-from sim_bridge import jit
+from flightctl.core import jit
 
 
 def _double(x):

@@ -19,7 +19,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightctl.client import Client, free_port  # noqa: E402
-from sim_bridge.server import FrameReader  # noqa: E402
+from flightctl.mavlink.framing import FrameReader  # noqa: E402
 
 ATTITUDE_PERIOD_STEPS = 2  # 1 kHz physics, 500 Hz attitude loop
 

@@ -10,8 +10,8 @@ import random
 
 import pytest
 
-from sim_bridge import wire
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+from flightctl.mavlink import wire
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
 from sim_bridge.plant import SafetyLimits, Wind
 from sim_bridge.server import SimConfig, SimServer, _Link
 

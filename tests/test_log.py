@@ -22,7 +22,7 @@ from flightctl.log.reader import LogError, flight_arrays, read_log, summarize
 from flightctl.log.records import FrameSplitter, Tick, TimingWindow
 from flightctl.log.schemas import CHANNELS, SCHEMAS
 from flightctl.log.writer import LogWriter
-from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 
 from flightctl.log.records import Tick, flat_tick, tick_from_flat
-from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
 
 STATE = VehicleState((0.1, 0.2, 1.0), (0.01, -0.02, 0.03), (0.99, 0.01, 0.02, 0.03), (0.1, 0.2, -0.3))
 

@@ -1,7 +1,7 @@
-"""Tests for the LQR design (flightctl.design) and the LQR controller built on it.
+"""Tests for the LQR design (flightctl.models) and the LQR controller built on it.
 
 The gains are checked against independent scipy solutions of the Riccati equations, not
-against python-control (which flightctl.design calls), so a wrong wrapper, a transposed
+against python-control (which flightctl.models.riccati calls), so a wrong wrapper, a transposed
 B or a wrong discretisation fails here.
 """
 
@@ -14,8 +14,10 @@ import scipy.signal
 
 from flightctl.controllers import make_controller
 from flightctl.controllers.lqr import LQR
-from flightctl.design import closed_loop_poles, dlqr_gain, hover_linearization, lqr_gain
-from flightctl.flight import fly, load_setup
+from flightctl.models.riccati import closed_loop_poles, dlqr_gain, lqr_gain
+from flightctl.models.dynamics import hover_linearization
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import PARAMS_DIR
 
 SETUP = load_setup()
@@ -119,8 +121,8 @@ def test_a_large_yaw_change_does_not_push_lqr_away_from_its_position_target(yaw_
     until the yaw caught up its pitch and roll pushed the wrong way; se3 and pd do not."""
     import math
 
-    from flightctl.flight import build_pipeline
-    from flightctl.types import Reference, VehicleState
+    from flightctl.controllers.pipeline import build_pipeline
+    from flightctl.core.types import Reference, VehicleState
     from sim_bridge.plant import Quadrotor
 
     setup = load_setup()

@@ -13,10 +13,11 @@ import math
 import pytest
 
 from flightctl.controllers.luukkonen import LuukkonenPD
-from flightctl.flight import build_pipeline, load_setup
-from flightctl.types import Reference, VehicleState
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.params import load_setup
+from flightctl.core.types import Reference, VehicleState
 from sim_bridge.plant import Quadrotor
-from sim_bridge.rotation import quat_from_euler, rotate
+from flightctl.core.rotation import quat_from_euler, rotate
 
 SETUP = load_setup()
 AF = SETUP.airframe

@@ -1,4 +1,4 @@
-"""Tests for flightctl.mixer: allocation inverse, rotor numbering and saturation priority."""
+"""Tests for flightctl.controllers.mixer: allocation inverse, rotor numbering and saturation priority."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from flightctl.mixer import Mixer
-from flightctl.types import MotorCommand, Wrench
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+from flightctl.controllers.mixer import Mixer
+from flightctl.core.types import MotorCommand, Wrench
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
 
 AF = load_airframe(DEFAULT_AIRFRAME_PATH)
 PLUS = AF.replace(layout="plus")

@@ -24,12 +24,14 @@ import pytest
 from flightctl.cli import main
 from flightctl.controllers import make_controller
 from flightctl.controllers.mpc import MPC
-from flightctl.flight import build_pipeline, fly, load_setup
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import DEFAULT_GAINS_PATH, flight_params_from_mapping
-from flightctl.runner import simulate
+from flightctl.sim.runner import simulate
 from flightctl.trajectories import make_trajectory
-from flightctl.types import Reference, VehicleState
-from sim_bridge.paramfile import ParamError, load_yaml_mapping
+from flightctl.core.types import Reference, VehicleState
+from flightctl.core.paramfile import ParamError, load_yaml_mapping
 from sim_bridge.plant import Quadrotor
 
 TAUS_S = (0.005, 0.072)
@@ -402,8 +404,28 @@ def test_a_zero_state_weight_is_flown_not_a_crash(zeroed):
     weights = [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
     weights[zeroed] = 0.0
     setup = setup_for(0.072, f"mpc.state_weights={weights}")
-    m = fly("mpc", "hover", setup=setup, start_offset_m=(0.05, 0.05, 0.05), duration_s=3.0).metrics()
+    with pytest.warns(RuntimeWarning, match=rf"mpc\.state_weights: weight \[{zeroed}\] is 0"):
+        m = fly("mpc", "hover", setup=setup, start_offset_m=(0.05, 0.05, 0.05), duration_s=3.0).metrics()
     assert m["exit_status"] == "complete" and m["mpc_failures"] == 0
+
+
+@pytest.mark.parametrize("zeroed", [0, 5], ids=["x", "yaw"])
+def test_a_zero_state_weight_leaves_the_terminal_riccati_well_posed(zeroed):
+    """Unfloored, an unweighted integrator (x, yaw) is a closed-loop pole on the unit circle:
+    the DARE has no stabilising solution and LAPACK's answer is the machine's luck. With the
+    stated floor the terminal design's slowest pole is inside by a margin far above rounding
+    (here 0.977 for yaw), so every machine gets the same finite P_f."""
+    weights = [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
+    weights[zeroed] = 0.0
+    setup = setup_for(0.005, f"mpc.state_weights={weights}")
+    with pytest.warns(RuntimeWarning, match="well posed"):
+        controller = make_controller("mpc", setup.airframe, setup.params)
+    mpc = getattr(controller, "inner", controller)  # inside the integral action, if any
+    ad, bd = mpc._discrete(*(v[None] for v in mpc._hover_point))
+    p_f, r_d = mpc._p_final, mpc._r * mpc.dt_s
+    k = np.linalg.solve(r_d + bd[0].T @ p_f @ bd[0], bd[0].T @ p_f @ ad[0])
+    radius = np.abs(np.linalg.eigvals(ad[0] - bd[0] @ k)).max()
+    assert np.all(np.isfinite(p_f)) and radius < 1.0 - 1.0e-3
 
 
 def test_osqp_needs_few_iterations_on_the_slow_motor_circle():

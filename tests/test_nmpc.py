@@ -20,15 +20,17 @@ import numpy as np
 import pytest
 
 from flightctl.cli import main
-from flightctl.compare import Scenario, fly_scenario
+from flightctl.sim.compare import Scenario, fly_scenario
 from flightctl.controllers import make_controller
 from flightctl.controllers.nmpc import NMPC, CasadiMissing
-from flightctl.flight import build_pipeline, fly, load_setup
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import DEFAULT_GAINS_PATH, flight_params_from_mapping
 from flightctl.trajectories import make_trajectory
-from sim_bridge.paramfile import ParamError, load_yaml_mapping
+from flightctl.core.paramfile import ParamError, load_yaml_mapping
 from sim_bridge.plant import Quadrotor
-from sim_bridge.rotation import quat_normalize
+from flightctl.core.rotation import quat_normalize
 
 GAINS = load_yaml_mapping(DEFAULT_GAINS_PATH)
 #: CasADi is the nmpc extra (in the test extra too); without it only the tests of the

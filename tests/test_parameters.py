@@ -14,7 +14,7 @@ import pytest
 from mavproxy_console import MAVPROXY, start_mavproxy
 
 from flightctl.client import param_name, param_value
-from flightctl.flight import load_setup
+from flightctl.params import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
 from flightctl.service.commander import ServiceParams
 from flightctl.service.parameters import (

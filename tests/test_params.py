@@ -1,4 +1,4 @@
-"""Tests of the strict parameter files: sim_bridge.paramfile, sim_bridge.airframe, flightctl.params.
+"""Tests of the strict parameter files: flightctl.core.paramfile, flightctl.core.airframe, flightctl.params.
 
 Every bad file is a mutated copy of a shipped file (loaded with ``yaml.safe_load``, changed,
 dumped into ``tmp_path``), so each case breaks exactly one rule. A failure must be a
@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flightctl.flight import load_setup
+from flightctl.params import load_setup
 from flightctl.params import DEFAULT_GAINS_PATH, SEED001_GAINS_PATH, load_flight_params
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, airframe_from_mapping, load_airframe
-from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, airframe_from_mapping, load_airframe
+from flightctl.core.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
 
 AIRFRAME = yaml.safe_load(Path(DEFAULT_AIRFRAME_PATH).read_text(encoding="utf-8"))
 GAINS = yaml.safe_load(Path(DEFAULT_GAINS_PATH).read_text(encoding="utf-8"))

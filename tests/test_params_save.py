@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from flightctl.client import param_name, param_value
-from flightctl.flight import load_setup
+from flightctl.params import load_setup
 from flightctl.launch import start_stack
 from flightctl.params import DEFAULT_GAINS_PATH, load_flight_params
 from flightctl.service.commander import ServiceParams
@@ -25,7 +25,7 @@ from flightctl.service.parameters import (
     ParameterStore,
     decode_value,
 )
-from sim_bridge.paramfile import ParamError
+from flightctl.core.paramfile import ParamError
 
 os.environ.setdefault("MAVLINK20", "1")
 

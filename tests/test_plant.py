@@ -1,6 +1,6 @@
 """Tests for sim_bridge.plant: the rigid-body quadrotor measured against closed-form physics.
 
-Conventions (sim_bridge.rotation): world z up, body FLU, quaternion (w, x, y, z) body to
+Conventions (flightctl.core.rotation): world z up, body FLU, quaternion (w, x, y, z) body to
 world. Every tolerance is a named constant with the reason for its size.
 """
 
@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
 from sim_bridge.plant import ExitStatus, PlantState, Quadrotor, SafetyLimits, Wind
-from sim_bridge.rotation import quat_from_euler, quat_to_matrix
+from flightctl.core.rotation import quat_from_euler, quat_to_matrix
 
 AF = load_airframe(DEFAULT_AIRFRAME_PATH)
 G = AF.gravity_m_s2

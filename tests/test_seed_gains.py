@@ -18,8 +18,9 @@ import math
 import numpy as np
 import pytest
 
-from flightctl.design import cascaded_pd_xy_polynomial
-from flightctl.flight import fly, load_setup
+from flightctl.controllers.pd import cascaded_pd_xy_polynomial
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.params import DEFAULT_GAINS_PATH, SEED001_GAINS_PATH
 
 SEED_KP, SEED_KD = 17.0, 16.4  # seed 001 table 2 (x, y)

@@ -16,7 +16,7 @@ import sys
 import pytest
 
 from flightctl.client import NAN, Client, param_value
-from flightctl.flight import load_setup
+from flightctl.params import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -269,7 +269,7 @@ def test_mavlink_flight_agrees_with_in_process_flight(controller):
     the client sent a moving sample for t = 9.999 s, which was followed 20 ms past the end
     (+10 %)."""
     from flightctl.demo import fly_helix
-    from flightctl.flight import fly
+    from flightctl.sim.flight import fly
 
     in_process = fly(controller, "circle").metrics()["rmse_m"]
     s = start_stack(controller, sim_args=("--max-speed", "2"), serve_args=("--no-log",))

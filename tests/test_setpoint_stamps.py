@@ -19,7 +19,7 @@ from flightctl.service.commander import (
     Mode,
     ServiceParams,
 )
-from flightctl.types import AttitudeTarget, Reference, VehicleState
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState
 
 NAN = math.nan
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)

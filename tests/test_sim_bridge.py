@@ -3,7 +3,7 @@
 The process tests start ``python -m sim_bridge`` and play a minimal PX4-style autopilot with
 pymavlink: a HEARTBEAT, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR received (free-run
 ones included, as the lockstep protocol asks; see :mod:`sim_bridge.server`).
-Frames: MAVLink NED / FRD on the wire, ENU / FLU inside (:mod:`sim_bridge.rotation`).
+Frames: MAVLink NED / FRD on the wire, ENU / FLU inside (:mod:`flightctl.core.rotation`).
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ import pytest  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sim_bridge import sensors  # noqa: E402
-from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe  # noqa: E402
+from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe  # noqa: E402
 from sim_bridge.plant import PlantState  # noqa: E402
-from sim_bridge.rotation import quat_from_euler, quat_to_euler  # noqa: E402
-from sim_bridge.server import FrameReader  # noqa: E402
+from flightctl.core.rotation import quat_from_euler, quat_to_euler  # noqa: E402
+from flightctl.mavlink.framing import FrameReader  # noqa: E402
 
 AF = load_airframe(DEFAULT_AIRFRAME_PATH)
 G = AF.gravity_m_s2

@@ -31,13 +31,14 @@ from flightctl.controllers.base import (
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR, flat_reference_state
 from flightctl.controllers.luukkonen import LuukkonenGains, LuukkonenPD
-from flightctl.flight import fly, load_setup
-from flightctl.mixer import Mixer, _max4, _min4
-from flightctl.pipeline import MotorLagCompensator
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
+from flightctl.controllers.mixer import Mixer, _max4, _min4
+from flightctl.controllers.motor_lag import MotorLagCompensator
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, SafetyLimits, Wind
-from sim_bridge.rotation import quat_to_matrix, wrap_pi
+from flightctl.core.rotation import quat_to_matrix, wrap_pi
 
 # The rewrite reorders a few float operations (inertia divided out once, the quaternion's
 # 1/2 moved into the step sizes, the body z axis read from the quaternion in luukkonen-pd):

@@ -7,7 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightctl.client import Client
-from flightctl.flight import load_setup
+from flightctl.params import load_setup
 from flightctl.service.daemon import Daemon, ServeOptions
 
 

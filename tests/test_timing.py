@@ -14,7 +14,7 @@ import pytest
 
 from flightctl.service import timing
 from flightctl.service.timing import LoopStats, PreciseTicker
-from sim_bridge import eventloop
+from flightctl.mavlink import eventloop
 
 PERIOD_S = 0.002
 

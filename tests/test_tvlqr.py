@@ -16,24 +16,18 @@ import pytest
 import scipy.linalg
 
 from flightctl.controllers.base import euler_angles_and_rates, jerk_body_rates, thrust_vector_attitude
-from flightctl.controllers.tvlqr import (
-    DEFAULT_R_DIAG,
-    TVLQR,
-    TVLQRDesign,
-    discretize,
-    dynamics,
-    euler_rate_matrix,
-    flat_reference,
-    linearize,
-    reference_trajectory,
-    riccati_recursion,
-    sample_flat_outputs,
-)
-from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
-from flightctl.flight import fly, load_setup
+from flightctl.controllers.tvlqr import DEFAULT_R_DIAG, TVLQR, TVLQRDesign
+from flightctl.models.discretization import discretize
+from flightctl.models.dynamics import dynamics, euler_rate_matrix, linearize
+from flightctl.models.flatness import flat_reference, reference_trajectory, sample_flat_outputs
+from flightctl.models.riccati import riccati_recursion
+from flightctl.models.riccati import dlqr_gain, lqr_gain
+from flightctl.models.dynamics import hover_linearization
+from flightctl.sim.flight import fly
+from flightctl.params import load_setup
 from flightctl.trajectories import Hover, make_trajectory
-from flightctl.types import Reference, VehicleState
-from sim_bridge.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
+from flightctl.core.types import Reference, VehicleState
+from flightctl.core.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
 
 SETUP = load_setup()
 AF = SETUP.airframe
@@ -522,7 +516,7 @@ def test_the_held_gain_turns_with_the_reference_yaw(psi_deg):
     a = base.update(0.0, VehicleState(pos, vel, q0, rates), Reference((0.0, 0.0, 1.0), (0.1, 0.0, 0.0), accel))
     turned = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
     qz = (np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2))
-    from sim_bridge.rotation import quat_multiply
+    from flightctl.core.rotation import quat_multiply
 
     b = turned.update(0.0, VehicleState(_turned(psi, pos), _turned(psi, vel), quat_multiply(qz, q0), rates),
                       Reference((0.0, 0.0, 1.0), _turned(psi, (0.1, 0.0, 0.0)), _turned(psi, accel), yaw_rad=psi))
@@ -576,8 +570,8 @@ def test_setpoint_mode_flies_a_streamed_circle_as_the_hover_lqr_does_designing_a
     """The circle's references fed one tick at a time, as the service's setpoints come
     (no preview): 16.5 mm RMSE against the hover LQR's 15.9 (its tilt is 2.3 deg, where the
     scheduled gain is within 3 % of hover's), with 17 grid points designed in 12 s."""
-    from flightctl.flight import build_pipeline
-    from flightctl.runner import simulate
+    from flightctl.controllers.pipeline import build_pipeline
+    from flightctl.sim.runner import simulate
     from sim_bridge.plant import Quadrotor
 
     pipeline = build_pipeline("tvlqr", AF, SETUP.params, None)

@@ -17,9 +17,10 @@ import math
 import threading
 
 from flightctl.controllers.tvlqr import DEFAULT_R_DIAG, HELD_GRID_RAD, TVLQR
-from flightctl.flight import build_pipeline, load_setup
-from flightctl.types import Reference, VehicleState
-from sim_bridge.rotation import quat_from_euler
+from flightctl.controllers.pipeline import build_pipeline
+from flightctl.params import load_setup
+from flightctl.core.types import Reference, VehicleState
+from flightctl.core.rotation import quat_from_euler
 
 SETUP = load_setup()
 AF = SETUP.airframe

@@ -1,4 +1,4 @@
-"""sim_bridge.wire: the hot messages packed and unpacked with one struct call, byte for byte
+"""flightctl.mavlink.wire: the hot messages packed and unpacked with one struct call, byte for byte
 what pymavlink writes and reads."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_bridge import wire  # noqa: E402
+from flightctl.mavlink import wire  # noqa: E402
 
 NAN = math.nan
 
@@ -122,13 +122,13 @@ def _same(a, b) -> bool:
 @pytest.mark.parametrize("noise_std", [(0.0, 0.0), (0.01, 0.1), (0.0, 0.1)])
 def test_the_compiled_sensor_step_is_the_composition_to_the_bit(noise_std):
     """sim_bridge.sensors.SensorStep (what each lockstep exchange sends, compiled) against
-    hil_sensor_fields and odometry_fields (the frame changes of sim_bridge.frames composed)
+    hil_sensor_fields and odometry_fields (the frame changes of flightctl.core.frames composed)
     packed by the codecs: random attitudes (w < 0, near-inverted), resting on the floor or
     not, still air and gusts with drag, noise off and on (the same draws in the same order)
     give the same values exactly, and the frames are those values packed by the codecs."""
-    from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+    from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
     from sim_bridge.plant import Quadrotor, Wind
-    from sim_bridge.rotation import quat_normalize
+    from flightctl.core.rotation import quat_normalize
     from sim_bridge.sensors import (
         FIELDS_UPDATED,
         HIL_SENSOR_VALUES,
@@ -170,14 +170,14 @@ def test_the_compiled_sensor_step_is_the_composition_to_the_bit(noise_std):
                 + wire.ODOMETRY.pack(seq + 1, 1, 51, t_usec, *odometry[:2], *o[3:6], o[6:10], *o[10:16], o[16:37],
                                      o[37:58], *odometry[-3:]))
         # time_usec goes on the wire exact, whatever its size (not through a float)
-        from sim_bridge.server import FrameReader
+        from flightctl.mavlink.framing import FrameReader
 
         for t_usec in (2**53 + 1, 2**64 - 1):
             assert [m.time_usec for m in FrameReader().feed(step.frames(t_usec, 0, 1, 51))] == [t_usec, t_usec]
 
 
 def test_the_compiled_frame_packer_writes_the_codecs_bytes():
-    """sim_bridge.wire.pack_frame (the compiled sensor step's packer) against Codec.pack for
+    """flightctl.mavlink.wire.pack_frame (the compiled sensor step's packer) against Codec.pack for
     every hot message: random values, signed and unsigned integers, trailing zeros."""
     import numpy as np
 
@@ -193,13 +193,13 @@ def test_the_compiled_frame_packer_writes_the_codecs_bytes():
 
 
 def test_the_compiled_actuator_read_decodes_what_the_frame_reader_decodes():
-    """sim_bridge.wire.actuator_controls (the simulator's every lockstep answer, one compiled
+    """flightctl.mavlink.wire.actuator_controls (the simulator's every lockstep answer, one compiled
     call) against FrameReader + Codec.unpack: random commands (NaN, infinities, exact zeros
     that MAVLink 2 truncation cuts), any flags; and a read that is anything else is left to
     the reader (0): a broken CRC, a cut frame, two frames, a HEARTBEAT with it, a signed frame."""
     import numpy as np
 
-    from sim_bridge.server import FrameReader
+    from flightctl.mavlink.framing import FrameReader
 
     rng = random.Random(9)
     buf, controls, mode_flags = np.zeros(256, dtype=np.uint8), np.zeros(4), np.zeros(2, dtype=np.uint64)

@@ -10,10 +10,12 @@ an offboard setpoint arrives, to run that loop at the next tick. Nothing here do
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from typing import Protocol
 
-from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
-from sim_bridge.rotation import Quat, Vec3, matrix_to_quat
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
+from flightctl.core.rotation import Quat, Vec3, matrix_to_quat
 
 
 class Controller(Protocol):
@@ -191,3 +193,11 @@ def jerk_body_rates(
         hx * b1[0] + hy * b1[1] + hz * b1[2],
         yaw_rate_rad_s * b3[2],
     )
+
+
+def percentile_ms(values: list[float], q: float) -> float:
+    """The ``q``-th percentile of durations in seconds, in milliseconds (NaN for none): the
+    solve-time statistics the optimising controllers report."""
+    if not values:
+        return math.nan
+    return float(np.percentile(values, q) * 1e3)

@@ -2,7 +2,7 @@
 
 Outputs ``y = (x, y, z, psi)``. The position is differentiated until the inputs appear:
 with ``c = T / m`` (specific thrust), ``b_i`` the body axes in the world frame and
-``w = (p, q, r)`` the body rates (frames of :mod:`sim_bridge.rotation`, world z up)::
+``w = (p, q, r)`` the body rates (frames of :mod:`flightctl.core.rotation`, world z up)::
 
     y''   = c b3 - g e3
     y'''  = c' b3 + c R (w x e3)                         w x e3 = (q, -p, 0)
@@ -30,7 +30,7 @@ compensator back to hover. ``y''`` and ``y'''`` are computed from the compensato
 **Error dynamics** (seed 002): ``v = y_d'''' - sum_i k_i (y^(i) - y_d^(i))`` for each of
 x, y, z (``i = 0..3``) and ``psi'' = psi_d'' - k1 e_psi' - k0 e_psi``. The reference
 supplies position .. snap and yaw, yaw rate, yaw acceleration
-(:class:`~flightctl.types.Reference`); a missing derivative is zero, so plain setpoints
+(:class:`~flightctl.core.types.Reference`); a missing derivative is zero, so plain setpoints
 fly too.
 
 **Gains from pole placement** (where seed 002 drew random ``k_i`` until the companion
@@ -104,8 +104,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
 
 #: Floor on cos(roll) in the yaw inversion (roll within ~84 deg of level stays exact).
 MIN_COS_ROLL = 0.1

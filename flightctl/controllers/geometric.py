@@ -1,7 +1,7 @@
 """Geometric tracking control on SE(3) (Lee, Leok and McClamroch, CDC 2010, eqs. 11-12).
 
 One loop, run whole at every call (the attitude rate), written in this package's frames
-(:mod:`sim_bridge.rotation`: world z up, body FLU, ``R`` body to world), so gravity is
+(:mod:`flightctl.core.rotation`: world z up, body FLU, ``R`` body to world), so gravity is
 ``-g e3`` and the thrust acts along ``+f b3`` (the paper's NED signs flip)::
 
     e_x = p - p_d,   e_v = v - v_d
@@ -71,9 +71,9 @@ import math
 from dataclasses import dataclass
 
 from flightctl.controllers.base import desired_axes, jerk_body_rates, limit_tilt
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import Quat, Vec3, quat_to_matrix
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import Quat, Vec3, quat_to_matrix
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 
 from flightctl.controllers.base import Controller
-from flightctl.types import Reference, VehicleState, Wrench, fast_new
-from sim_bridge.rotation import Vec3
+from flightctl.core.types import Reference, VehicleState, Wrench, fast_new
+from flightctl.core.rotation import Vec3
 
 
 class IntegralAction:

@@ -1,5 +1,5 @@
-"""Compiled pieces the controllers' numba kernels share (sim_bridge.jit): a kernel can call
-only compiled functions, so these are flightctl.controllers.base's and sim_bridge.rotation's
+"""Compiled pieces the controllers' numba kernels share (flightctl.core.jit): a kernel can call
+only compiled functions, so these are flightctl.controllers.base's and flightctl.core.rotation's
 helpers in compiled form, operation for operation (tests/test_core_speed.py holds them to
 those, to the bit)."""
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from math import asin, atan2, cos, sin
 
-from sim_bridge.jit import kernel
+from flightctl.core.jit import kernel
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi  # as in wrap_pi
@@ -16,7 +16,7 @@ _TWO_PI = 2.0 * math.pi  # as in wrap_pi
 
 @kernel("float64(float64)")
 def wrap_pi(angle_rad):
-    """``angle_rad`` wrapped to [-pi, pi): sim_bridge.rotation.wrap_pi, compiled for the controllers' kernels."""
+    """``angle_rad`` wrapped to [-pi, pi): flightctl.core.rotation.wrap_pi, compiled for the controllers' kernels."""
     return (angle_rad + _PI) % _TWO_PI - _PI
 
 

@@ -30,10 +30,11 @@ from math import asin, atan2, cos, sin, sqrt
 import numpy as np
 
 from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
-from flightctl.design import dlqr_gain, hover_linearization, lqr_gain
-from flightctl.types import ZERO3, Reference, VehicleState, Wrench, fast_new
-from sim_bridge.airframe import Airframe
-from sim_bridge.jit import kernel
+from flightctl.models.riccati import dlqr_gain, lqr_gain, well_posed_state_weights
+from flightctl.models.dynamics import hover_linearization
+from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_new
+from flightctl.core.airframe import Airframe
+from flightctl.core.jit import kernel
 
 
 class LQR:
@@ -54,7 +55,7 @@ class LQR:
     ) -> None:
         self.airframe = airframe
         a, b = hover_linearization(airframe)
-        q, r = np.diag(q_diag), np.diag(r_diag)
+        q, r = np.diag(well_posed_state_weights(q_diag, "lqr.q_diag")), np.diag(r_diag)
         k = dlqr_gain(a, b, q, r, 1.0 / rate_hz) if discrete else lqr_gain(a, b, q, r)
         self.gain_matrix = k
         self.max_position_error_m = max_position_error_m
@@ -151,7 +152,7 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
     (position and velocity, each only if ``has_...``; acceleration, jerk, yaw, yaw rate),
     with the constants ``k`` :class:`LQR` lays out (``_MASS`` ...).
 
-    Compiled (sim_bridge.jit): the interpreted tick cost 4-6 us, most of it bytecodes
+    Compiled (flightctl.core.jit): the interpreted tick cost 4-6 us, most of it bytecodes
     dispatching float operations. tests/test_core_speed.py holds it to ``py_func``, the same
     lines interpreted, to the bit.
     """

@@ -40,10 +40,10 @@ from math import asin, atan, cos, sin, sqrt
 import numpy as np
 
 from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
-from flightctl.types import ZERO3, Reference, VehicleState, Wrench, fast_new
-from sim_bridge.airframe import Airframe
-from sim_bridge.jit import kernel
-from sim_bridge.rotation import Vec3
+from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_new
+from flightctl.core.airframe import Airframe
+from flightctl.core.jit import kernel
+from flightctl.core.rotation import Vec3
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ def luukkonen_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz
     """One tick of seed 000's law (module docstring): ``(thrust N, torque x, y, z N m)`` for
     the state (position, velocity, attitude quaternion w x y z, body rates; world z up,
     body FLU) and the reference (position, velocity, acceleration, yaw, yaw rate), with the
-    gains :class:`LuukkonenPD` lays out in ``k``. Compiled (sim_bridge.jit): interpreted,
+    gains :class:`LuukkonenPD` lays out in ``k``. Compiled (flightctl.core.jit): interpreted,
     the tick was 3-6 us, most of it bytecodes around two dozen float operations and math
     calls; tests/test_core_speed.py holds it to its source interpreted, to the bit."""
     m, g = k[_MASS], k[_GRAVITY]

@@ -21,8 +21,8 @@ Two things are added:
   the motor's first-order time constant ``tau`` (``params/crazyflie.yaml``), so the actual
   rotor thrusts are four more states, ``f' = (f_cmd - f) / tau`` (linearised about the
   reference). The MPC then plans the lead itself, inside the command limits, and
-  :func:`~flightctl.flight.build_pipeline` leaves the commands alone (no
-  :class:`~flightctl.pipeline.MotorLagCompensator`, whose clipped heuristic lead would
+  :func:`~flightctl.controllers.pipeline.build_pipeline` leaves the commands alone (no
+  :class:`~flightctl.controllers.pipeline.MotorLagCompensator`, whose clipped heuristic lead would
   make the rotors respond other than modelled). The controller estimates the rotor speeds
   by running the motor model on its own commands, as the compensator does.
 
@@ -108,15 +108,18 @@ from flightctl.controllers.base import (
     desired_axes,
     euler_angles_and_rates,
     euler_angles_of_axes,
+    percentile_ms,
 )
-from flightctl.controllers.tvlqr import discretize, dynamics, flat_reference, linearize, sample_flat_outputs
-from flightctl.design import lqr_gain
-from flightctl.mixer import Mixer
-from flightctl.pipeline import MotorLagCompensator
+from flightctl.models.discretization import discretize
+from flightctl.models.dynamics import dynamics, linearize
+from flightctl.models.flatness import flat_reference, sample_flat_outputs
+from flightctl.models.riccati import lqr_gain, well_posed_state_weights
+from flightctl.controllers.mixer import Mixer
+from flightctl.controllers.motor_lag import MotorLagCompensator
 from flightctl.trajectories import Trajectory
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import wrap_pi
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import wrap_pi
 
 #: A reference further than this from the schedule's nominal position is not the trajectory
 #: the schedule was built for: the reference is then held (as for a setpoint).
@@ -178,10 +181,6 @@ class MPCStats:
         return sum(self.failures.values())
 
 
-def _percentile_ms(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q) * 1e3) if values else math.nan
-
-
 class MPC:
     """LTV MPC on the rotor thrusts, re-solved at ``settings.rate_hz``, hover-LQR fallback.
 
@@ -189,10 +188,10 @@ class MPC:
     :func:`~flightctl.controllers.make_controller`). The motor time constant is the
     airframe's. See the module docstring for the problem solved.
 
-    ``models_motor_lag`` tells :func:`~flightctl.flight.build_pipeline` that this
+    ``models_motor_lag`` tells :func:`~flightctl.controllers.pipeline.build_pipeline` that this
     controller plans its own lead through the motor lag (no lag compensator behind it).
     The fallback's ticks then get the lead the pipeline would have given them: a
-    :class:`~flightctl.pipeline.MotorLagCompensator` with ``fallback_lag_time_constant_s``
+    :class:`~flightctl.controllers.pipeline.MotorLagCompensator` with ``fallback_lag_time_constant_s``
     (``motor_lag_compensation.effective_time_constant_s``), started from the rotor-speed
     estimate; without it the hover LQR alone loses the vehicle behind a 0.072 s motor.
     """
@@ -252,7 +251,9 @@ class MPC:
         nx = self.nx
 
         # Weights: Q dt, R dt (units of the continuous cost, as tvlqr), terminal = hover DARE.
-        q12 = np.diag(np.asarray(settings.state_weights, dtype=float))
+        # A zero weight is raised to a small one (models.riccati.well_posed_state_weights):
+        # the terminal DARE of an unweighted integrator (position, yaw) has no stabilising solution.
+        q12 = np.diag(well_posed_state_weights(settings.state_weights, "mpc.state_weights"))
         self._q = np.zeros((nx, nx))
         self._q[:12, :12] = q12
         self._r = settings.rotor_thrust_weight * np.eye(4)
@@ -517,13 +518,13 @@ class MPC:
             "mpc_unconstrained_solves": st.unconstrained_solves,
             "mpc_iterations_mean": float(np.mean(st.iterations)) if st.iterations else math.nan,
             "mpc_iterations_max": max(st.iterations, default=0),
-            "mpc_solve_ms_p50": _percentile_ms(st.solve_times_s, 50),
-            "mpc_solve_ms_p99": _percentile_ms(st.solve_times_s, 99),
-            "mpc_solve_ms_max": _percentile_ms(st.solve_times_s, 100),
-            "mpc_replan_ms_p50": _percentile_ms(st.replan_times_s, 50),
-            "mpc_replan_ms_p99": _percentile_ms(st.replan_times_s, 99),
-            "mpc_replan_cpu_ms_p50": _percentile_ms(st.replan_cpu_s, 50),
-            "mpc_replan_cpu_ms_p99": _percentile_ms(st.replan_cpu_s, 99),
+            "mpc_solve_ms_p50": percentile_ms(st.solve_times_s, 50),
+            "mpc_solve_ms_p99": percentile_ms(st.solve_times_s, 99),
+            "mpc_solve_ms_max": percentile_ms(st.solve_times_s, 100),
+            "mpc_replan_ms_p50": percentile_ms(st.replan_times_s, 50),
+            "mpc_replan_ms_p99": percentile_ms(st.replan_times_s, 99),
+            "mpc_replan_cpu_ms_p50": percentile_ms(st.replan_cpu_s, 50),
+            "mpc_replan_cpu_ms_p99": percentile_ms(st.replan_cpu_s, 99),
         }
 
     def _advance(self, t_s: float) -> None:

@@ -59,15 +59,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from flightctl.controllers.base import Controller, RateDivider, desired_axes
-from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC, _percentile_ms
-from flightctl.controllers.tvlqr import flat_reference, sample_flat_outputs
-from flightctl.mixer import Mixer
-from flightctl.pipeline import MotorLagCompensator
+from flightctl.controllers.base import Controller, RateDivider, desired_axes, percentile_ms
+from flightctl.controllers.mpc import BOUND_MARGIN, ENVELOPE_REENTRY, MPC
+from flightctl.models.flatness import flat_reference, sample_flat_outputs
+from flightctl.models.riccati import well_posed_state_weights
+from flightctl.controllers.mixer import Mixer
+from flightctl.controllers.motor_lag import MotorLagCompensator
 from flightctl.trajectories import Trajectory
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import matrix_to_quat, quat_from_euler
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import matrix_to_quat, quat_from_euler
 
 #: The solvers the ``solver`` setting may name (CasADi nlpsol plugins).
 SOLVERS = ("fatrop", "ipopt")
@@ -184,7 +185,7 @@ class NMPC:
         self._cos_envelope_tilt = math.cos(settings.envelope_tilt_rad)
         self._cos_reentry_tilt = math.cos(ENVELOPE_REENTRY * settings.envelope_tilt_rad)
 
-        self._q = np.diag(np.r_[np.asarray(settings.state_weights, dtype=float), np.zeros(4)])
+        self._q = np.diag(np.r_[well_posed_state_weights(settings.state_weights, "nmpc.state_weights"), np.zeros(4)])
         self._r = settings.rotor_thrust_weight * np.eye(4)
         self._step = self._step_function(ca)
         self._p_final = self._terminal_cost(ca)
@@ -368,11 +369,11 @@ class NMPC:
             "nmpc_projected_solves": st.projected_solves,
             "nmpc_iterations_mean": float(np.mean(st.iterations)) if st.iterations else math.nan,
             "nmpc_iterations_max": max(st.iterations, default=0),
-            "nmpc_solve_ms_p50": _percentile_ms(st.solve_times_s, 50),
-            "nmpc_solve_ms_p99": _percentile_ms(st.solve_times_s, 99),
-            "nmpc_solve_ms_max": _percentile_ms(st.solve_times_s, 100),
-            "nmpc_solve_cpu_ms_p50": _percentile_ms(st.solve_cpu_s, 50),
-            "nmpc_solve_cpu_ms_p99": _percentile_ms(st.solve_cpu_s, 99),
+            "nmpc_solve_ms_p50": percentile_ms(st.solve_times_s, 50),
+            "nmpc_solve_ms_p99": percentile_ms(st.solve_times_s, 99),
+            "nmpc_solve_ms_max": percentile_ms(st.solve_times_s, 100),
+            "nmpc_solve_cpu_ms_p50": percentile_ms(st.solve_cpu_s, 50),
+            "nmpc_solve_cpu_ms_p99": percentile_ms(st.solve_cpu_s, 99),
         }
 
     # The rotor-speed estimate, the commands' box and the fallback's ticks are the LTV MPC's

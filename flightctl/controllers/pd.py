@@ -21,6 +21,8 @@ the seed's Euler-angle difference for small angles and stays defined at any atti
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from dataclasses import dataclass
 
 from flightctl.controllers.base import (
@@ -30,9 +32,9 @@ from flightctl.controllers.base import (
     limit_tilt,
     thrust_vector_attitude,
 )
-from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import IDENTITY_Q, Vec3
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import IDENTITY_Q, Vec3
 
 
 @dataclass(frozen=True)
@@ -176,3 +178,13 @@ class CascadedPD:
         if self._divider.due(t_s):
             self._target = self.position.update(t_s, state, reference)
         return self.attitude.update(t_s, state, self._target)
+
+
+def cascaded_pd_xy_polynomial(kp_pos: float, kd_pos: float, kp_att: float, kd_att: float) -> np.ndarray:
+    """Characteristic polynomial of one horizontal axis under the seed 001 cascade.
+
+    With ``x'' = g theta``, ``theta_des = (kp e + kd e')/g`` and
+    ``theta'' = kp_att (theta_des - theta) - kd_att theta'`` the loop is
+    ``s^4 + kd_att s^3 + kp_att s^2 + kp_att kd s + kp_att kp`` (motor lag neglected).
+    """
+    return np.array([1.0, kd_att, kp_att, kp_att * kd_pos, kp_att * kp_pos])

@@ -13,12 +13,12 @@ Seed 000's recipe, done at design time and then gain-scheduled:
    switched every ``1 / rate_hz`` ("gain scheduling").
 
 State and input are those of :mod:`flightctl.controllers.lqr` and
-:data:`flightctl.design.STATE_NAMES`: ``x = [x y z roll pitch yaw vx vy vz droll dpitch dyaw]``
+:data:`flightctl.models.dynamics.STATE_NAMES`: ``x = [x y z roll pitch yaw vx vy vz droll dpitch dyaw]``
 (world position, Z-Y-X Euler angles, world velocity, Euler-angle *rates*) and
 ``u = [T, tau_roll, tau_pitch, tau_yaw]`` (collective thrust along body z, N, and body
 torques, N m; the hover LQR's first input is ``T - m g``, which only shifts ``u0``).
 
-Model (seed 000 eq. 3, written with matrices; frames of :mod:`sim_bridge.rotation`)::
+Model (seed 000 eq. 3, written with matrices; frames of :mod:`flightctl.core.rotation`)::
 
     p' = v
     v' = (T / m) R(eta) e3 - g e3                      (no drag: the seeds model none)
@@ -28,7 +28,7 @@ Model (seed 000 eq. 3, written with matrices; frames of :mod:`sim_bridge.rotatio
 
     W = [[1, 0, -s_theta], [0, c_phi, s_phi c_theta], [0, -s_phi, c_phi c_theta]]
 
-At hover the Jacobians reduce to :func:`flightctl.design.hover_linearization` exactly.
+At hover the Jacobians reduce to :func:`flightctl.models.dynamics.hover_linearization` exactly.
 
 Decisions (measured in ``tests/test_tvlqr.py`` and ``benchmarks/bench_tvlqr.py``):
 
@@ -58,7 +58,7 @@ Decisions (measured in ``tests/test_tvlqr.py`` and ``benchmarks/bench_tvlqr.py``
   continuous cost-to-go ``S(t)``; the default ``Q_f`` is the hover CARE solution (the
   cost-to-go of the hover LQR that takes over after the horizon). A constant ``Q, R``
   scale leaves ``K`` unchanged, so over a long hover horizon ``K_0`` equals
-  :func:`flightctl.design.dlqr_gain` at the schedule rate. (At 100 Hz that gain is ~20 %
+  :func:`flightctl.models.riccati.dlqr_gain` at the schedule rate. (At 100 Hz that gain is ~20 %
   softer than the CARE gain: it assumes the input held for 10 ms. Scheduling at 500 Hz
   changes the tracking by ~1 %, so 100 Hz stays.)
 
@@ -80,19 +80,20 @@ import numpy as np
 
 from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.controllers.lqr import LQR, flat_reference_state
-from flightctl.design import hover_linearization
-from flightctl.trajectories import Trajectory
-from flightctl.types import Reference, VehicleState, Wrench
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import quat_multiply, wrap_pi
+from flightctl.models.discretization import discretize
+from flightctl.models.dynamics import hover_linearization, linearize
+from flightctl.models.flatness import FlatReference, flat_reference, sample_flat_outputs, sample_times
+from flightctl.models.riccati import riccati_recursion, well_posed_state_weights
+from flightctl.core.types import Trajectory
+from flightctl.core.types import Reference, VehicleState, Wrench
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import quat_multiply, wrap_pi
 
 #: The seed's input weights (seed 001 ``R = diag(0.1, 1, 1, 1)``, as ``params/gains.yaml``).
 DEFAULT_R_DIAG = (0.1, 1.0, 1.0, 1.0)
 #: A reference further than this from the schedule's nominal position is not the
 #: trajectory the gains were designed for: fall back to the hover LQR on ``reference``.
 SCHEDULE_TOLERANCE_M = 0.5
-#: Above this reference pitch the Euler-angle model (singular at 90 deg) is refused.
-MAX_REFERENCE_PITCH_RAD = math.radians(80.0)
 _SCHEDULE_TOLERANCE_SQ = SCHEDULE_TOLERANCE_M * SCHEDULE_TOLERANCE_M
 #: Setpoint mode: the grid of operating points the held reference's gain is designed on
 #: (attitude, rad, and thrust, a fraction of the weight), and how many designs are kept.
@@ -114,398 +115,6 @@ _STAND_IN_OFFSETS = tuple(sorted(
      for j in range(-HELD_STAND_IN_CELLS, HELD_STAND_IN_CELLS + 1)
      for k in range(-HELD_STAND_IN_CELLS, HELD_STAND_IN_CELLS + 1) if (i, j, k) != (0, 0, 0)),
     key=lambda d: (d[0] * d[0] + d[1] * d[1] + d[2] * d[2], d)))
-
-
-# --- the model ---------------------------------------------------------------------------
-
-
-def _inertia(airframe: Airframe) -> np.ndarray:
-    return np.asarray(airframe.inertia_kg_m2, dtype=float)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (..., 3) arrays (np.cross is slow on small batches)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), axis=-1)
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.sum(a * b, axis=-1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """``[v]x`` for (..., 3) -> (..., 3, 3)."""
-    z = np.zeros_like(v[..., 0])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack(
-        (np.stack((z, -w, y), -1), np.stack((w, z, -x), -1), np.stack((-y, x, z), -1)), -2
-    )
-
-
-def _rows(*rows) -> np.ndarray:
-    """Stack nested lists of equally shaped arrays (or scalars) into (..., 3, 3)."""
-    return np.stack([np.stack(np.broadcast_arrays(*r), -1) for r in rows], -2)
-
-
-def euler_rate_matrix(phi: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``W(eta)`` with ``omega_body = W eta'`` (Z-Y-X angles), shape (..., 3, 3)."""
-    sf, cf, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
-    one, zero = np.ones_like(phi), np.zeros_like(phi)
-    return _rows((one, zero, -st), (zero, cf, sf * ct), (zero, -sf, cf * ct))
-
-
-def _inverse_euler_rate_matrix(sf, cf, st, ct) -> np.ndarray:
-    one, zero = np.ones_like(sf), np.zeros_like(sf)
-    return _rows((one, sf * st / ct, cf * st / ct), (zero, cf, -sf), (zero, sf / ct, cf / ct))
-
-
-def _thrust_axis(sf, cf, st, ct, sp, cp) -> np.ndarray:
-    """Body z axis in the world frame, ``R(eta) e3`` (seed 000 eq. 3 velocity rows)."""
-    return np.stack((cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf), -1)
-
-
-def dynamics(airframe: Airframe, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``x' = f(x, u)`` of the 12-state Euler-angle model (rows of ``x, u`` may be batched).
-
-    Written directly from the equations in the module docstring (``W`` inverted by a
-    linear solve), independently of :func:`linearize`, so each checks the other.
-    """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    m, g = airframe.mass_kg, airframe.gravity_m_s2
-    j = _inertia(airframe)
-    phi, theta, psi = x[..., 3], x[..., 4], x[..., 5]
-    deta = x[..., 9:12]
-    sf, cf, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
-    b3 = _thrust_axis(sf, cf, st, ct, np.sin(psi), np.cos(psi))
-    accel = (u[..., 0] / m)[..., None] * b3
-    accel[..., 2] -= g
-    w = euler_rate_matrix(phi, theta)
-    dphi, dtheta = deta[..., 0], deta[..., 1]
-    zero = np.zeros_like(phi)
-    w_dot = _rows(
-        (zero, zero, -ct * dtheta),
-        (zero, -sf * dphi, cf * ct * dphi - sf * st * dtheta),
-        (zero, -cf * dphi, -sf * ct * dphi - cf * st * dtheta),
-    )
-    omega = np.einsum("...ij,...j->...i", w, deta)
-    omega_dot = (u[..., 1:4] - _cross(omega, j * omega)) / j
-    rhs = omega_dot - np.einsum("...ij,...j->...i", w_dot, deta)
-    eta_ddot = np.linalg.solve(w, rhs[..., None])[..., 0]
-    return np.concatenate((x[..., 6:9], deta, accel, eta_ddot), axis=-1)
-
-
-def linearize(airframe: Airframe, x0: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic Jacobians ``A = df/dx``, ``B = df/du`` at ``(x0, u0)``.
-
-    ``x0`` is (12,) or (N, 12), ``u0`` (4,) or (N, 4); returns (12, 12) and (12, 4) or
-    (N, 12, 12) and (N, 12, 4), vectorised over N. With ``c = omega' - W' eta'`` and
-    ``eta'' = W^-1 c``::
-
-        d eta''/d eta_i  = W^-1 (dc/d eta_i - W_i eta'')           (i = roll, pitch)
-        dc/d eta_i       = -J^-1 M W_i eta' - (dW'/d eta_i) eta'
-        d eta''/d eta'   = W^-1 (-J^-1 M W - W' - [W_roll eta', W_pitch eta', 0])
-        d eta''/d tau    = W^-1 J^-1
-        M = d(omega x J omega)/d omega = [omega]x J - [J omega]x
-
-    (``W_i = dW/d eta_i``; ``W`` does not depend on yaw.)
-    """
-    x0 = np.asarray(x0, dtype=float)
-    u0 = np.asarray(u0, dtype=float)
-    single = x0.ndim == 1
-    x0 = np.atleast_2d(x0)
-    u0 = np.atleast_2d(u0)
-    n = x0.shape[0]
-    m = airframe.mass_kg
-    j = _inertia(airframe)
-    phi, theta, psi = x0[:, 3], x0[:, 4], x0[:, 5]
-    deta = x0[:, 9:12]
-    dphi, dtheta = deta[:, 0], deta[:, 1]
-    thrust_acc = u0[:, 0] / m
-    sf, cf, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
-    sp, cp = np.sin(psi), np.cos(psi)
-    zero = np.zeros_like(phi)
-
-    a = np.zeros((n, 12, 12))
-    b = np.zeros((n, 12, 4))
-    idx = np.arange(3)
-    a[:, idx, idx + 6] = 1.0
-    a[:, idx + 3, idx + 9] = 1.0
-
-    # Translation: v' = (T/m) b3(eta) - g e3.
-    db3_dphi = np.stack((-cp * st * sf + sp * cf, -sp * st * sf - cp * cf, -ct * sf), -1)
-    db3_dtheta = np.stack((cp * ct * cf, sp * ct * cf, -st * cf), -1)
-    db3_dpsi = np.stack((-sp * st * cf + cp * sf, cp * st * cf + sp * sf, zero), -1)
-    a[:, 6:9, 3] = thrust_acc[:, None] * db3_dphi
-    a[:, 6:9, 4] = thrust_acc[:, None] * db3_dtheta
-    a[:, 6:9, 5] = thrust_acc[:, None] * db3_dpsi
-    b[:, 6:9, 0] = _thrust_axis(sf, cf, st, ct, sp, cp) / m
-
-    # Rotation.
-    w = _rows((1.0 + zero, zero, -st), (zero, cf, sf * ct), (zero, -sf, cf * ct))
-    w_inv = _inverse_euler_rate_matrix(sf, cf, st, ct)
-    w_phi = _rows((zero, zero, zero), (zero, -sf, cf * ct), (zero, -cf, -sf * ct))
-    w_theta = _rows((zero, zero, -ct), (zero, zero, -sf * st), (zero, zero, -cf * st))
-    w_phiphi = _rows((zero, zero, zero), (zero, -cf, -sf * ct), (zero, sf, -cf * ct))
-    w_phitheta = _rows((zero, zero, zero), (zero, zero, -cf * st), (zero, zero, sf * st))
-    w_thetatheta = _rows((zero, zero, st), (zero, zero, -sf * ct), (zero, zero, -cf * ct))
-    dphi3, dtheta3 = dphi[:, None, None], dtheta[:, None, None]
-    w_dot = w_phi * dphi3 + w_theta * dtheta3
-    w_dot_phi = w_phiphi * dphi3 + w_phitheta * dtheta3  # d(W')/d roll
-    w_dot_theta = w_phitheta * dphi3 + w_thetatheta * dtheta3  # d(W')/d pitch
-
-    def mv(mat, vec):
-        return np.einsum("nij,nj->ni", mat, vec)
-
-    omega = mv(w, deta)
-    j_omega = j * omega
-    omega_dot = (u0[:, 1:4] - _cross(omega, j_omega)) / j
-    eta_ddot = mv(w_inv, omega_dot - mv(w_dot, deta))
-    gyro = _skew(omega) * j[None, None, :] - _skew(j_omega)  # M, (n, 3, 3)
-    j_inv_gyro = gyro / j[None, :, None]  # J^-1 M
-    for i, (w_i, w_dot_i) in enumerate(((w_phi, w_dot_phi), (w_theta, w_dot_theta))):
-        dc = -mv(j_inv_gyro, mv(w_i, deta)) - mv(w_dot_i, deta)
-        a[:, 9:12, 3 + i] = mv(w_inv, dc - mv(w_i, eta_ddot))
-    d_rate = np.zeros((n, 3, 3))
-    d_rate[:, :, 0] = mv(w_phi, deta)
-    d_rate[:, :, 1] = mv(w_theta, deta)
-    a[:, 9:12, 9:12] = w_inv @ (-(j_inv_gyro @ w) - w_dot - d_rate)
-    b[:, 9:12, 1:4] = w_inv / j[None, None, :]
-    if single:
-        return a[0], b[0]
-    return a, b
-
-
-# --- the reference from differential flatness -------------------------------------------
-
-
-@dataclass(frozen=True)
-class FlatReference:
-    """Samples of the reference: ``t`` (N+1,), ``x0`` (N+1, 12), ``u0`` (N+1, 4), and the
-    derivatives the interpolation and checks use: ``accel`` (flat acceleration, N+1 x 3),
-    ``eta_ddot`` (Euler accelerations), ``body_rate`` and ``body_accel`` (``omega``, ``omega'``)."""
-
-    t: np.ndarray
-    x0: np.ndarray
-    u0: np.ndarray
-    accel: np.ndarray
-    eta_ddot: np.ndarray
-    body_rate: np.ndarray
-    body_accel: np.ndarray
-
-
-def _unit_and_derivatives(v, dv, ddv):
-    """``e = v/|v|`` and its first two time derivatives (rows)."""
-    n = np.linalg.norm(v, axis=-1)
-    e = v / n[:, None]
-    dn = _dot(e, dv)
-    de = (dv - dn[:, None] * e) / n[:, None]
-    ddn = _dot(de, dv) + _dot(e, ddv)
-    dde = (ddv - ddn[:, None] * e - 2.0 * dn[:, None] * de) / n[:, None]
-    return e, de, dde, n
-
-
-def sample_flat_outputs(trajectory: Trajectory, t: np.ndarray) -> np.ndarray:
-    """``trajectory.reference(t_k)`` as rows ``[p v a j s (3 each), yaw, yaw', yaw'']`` (N, 18)."""
-    reference = trajectory.reference
-    rows = []
-    for tk in t.tolist():
-        r = reference(tk)
-        rows.append((*r.position_m, *r.velocity_m_s, *r.acceleration_m_s2, *r.jerk_m_s3, *r.snap_m_s4,
-                     r.yaw_rad, r.yaw_rate_rad_s, r.yaw_accel_rad_s2))
-    return np.array(rows, dtype=float).reshape(len(rows), 18)
-
-
-def flat_reference(airframe: Airframe, flat: np.ndarray, t: np.ndarray) -> FlatReference:
-    """``x0, u0`` of flat-output samples (rows of :func:`sample_flat_outputs`)."""
-    m, g = airframe.mass_kg, airframe.gravity_m_s2
-    j = _inertia(airframe)
-    flat = np.asarray(flat, dtype=float)
-    pos, vel, acc, jerk, snap = (flat[:, 3 * i : 3 * i + 3] for i in range(5))
-    yaw, dyaw, ddyaw = flat[:, 15], flat[:, 16], flat[:, 17]
-
-    force = m * acc
-    force[:, 2] += m * g
-    if np.any(force[:, 2] <= 0.0):
-        raise ValueError("the trajectory demands thrust at or below the horizon (free fall); "
-                         "the Euler-angle model cannot follow it")
-    # Body z along the thrust; F' = m j, F'' = m s.
-    b3, db3, ddb3, thrust = _unit_and_derivatives(force, m * jerk, m * snap)
-    # b2 = b3 x c / |b3 x c| with the heading c = (cos yaw, sin yaw, 0) (thrust_vector_attitude).
-    cy, sy, zero = np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)
-    c = np.stack((cy, sy, zero), -1)
-    dc = dyaw[:, None] * np.stack((-sy, cy, zero), -1)
-    ddc = ddyaw[:, None] * np.stack((-sy, cy, zero), -1) - (dyaw**2)[:, None] * c
-    v2 = _cross(b3, c)
-    if not np.all(np.linalg.norm(v2, axis=-1) > 1e-6):
-        raise ValueError("the thrust points along the heading (pitch 90 deg): the yaw is undefined there")
-    dv2 = _cross(db3, c) + _cross(b3, dc)
-    ddv2 = _cross(ddb3, c) + 2.0 * _cross(db3, dc) + _cross(b3, ddc)
-    b2, db2, ddb2, _ = _unit_and_derivatives(v2, dv2, ddv2)
-    b1 = _cross(b2, b3)
-    db1 = _cross(db2, b3) + _cross(b2, db3)
-    ddb1 = _cross(ddb2, b3) + 2.0 * _cross(db2, db3) + _cross(b2, ddb3)
-    # b_i' = omega x b_i (omega in the world frame, components p, q, r along b1, b2, b3).
-    p = -_dot(db3, b2)
-    q = _dot(db3, b1)
-    r = _dot(db1, b2)
-    omega = np.stack((p, q, r), -1)
-    omega_dot = np.stack(
-        (-_dot(ddb3, b2) - _dot(db3, db2), _dot(ddb3, b1) + _dot(db3, db1), _dot(ddb1, b2) + _dot(db1, db2)), -1
-    )
-    # Z-Y-X Euler angles of R = [b1 b2 b3].
-    phi = np.arctan2(b2[:, 2], b3[:, 2])
-    theta = np.arcsin(np.clip(-b1[:, 2], -1.0, 1.0))
-    psi = np.arctan2(b1[:, 1], b1[:, 0])
-    if np.any(np.abs(theta) > MAX_REFERENCE_PITCH_RAD):
-        raise ValueError("the reference pitch exceeds 80 deg; the Euler-angle model is singular at 90 deg")
-    sf, cf, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
-    w_inv = _inverse_euler_rate_matrix(sf, cf, st, ct)
-    deta = np.einsum("nij,nj->ni", w_inv, omega)
-    dphi, dtheta = deta[:, 0], deta[:, 1]
-    w_dot = _rows(
-        (zero, zero, -ct * dtheta),
-        (zero, -sf * dphi, cf * ct * dphi - sf * st * dtheta),
-        (zero, -cf * dphi, -sf * ct * dphi - cf * st * dtheta),
-    )
-    eta_ddot = np.einsum("nij,nj->ni", w_inv, omega_dot - np.einsum("nij,nj->ni", w_dot, deta))
-    torque = j * omega_dot + _cross(omega, j * omega)
-    x0 = np.concatenate((pos, np.stack((phi, theta, psi), -1), vel, deta), axis=1)
-    u0 = np.concatenate((thrust[:, None], torque), axis=1)
-    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u0))):
-        raise ValueError("the trajectory's flat outputs are not finite")
-    return FlatReference(np.asarray(t, dtype=float), x0, u0, acc, eta_ddot, omega, omega_dot)
-
-
-def _sample_times(trajectory: Trajectory, dt_s: float, duration_s: float | None) -> np.ndarray:
-    duration = trajectory.duration_s if duration_s is None else float(duration_s)
-    n = int(round(duration / dt_s))
-    if n < 1:
-        raise ValueError(f"duration {duration} s is shorter than one schedule step ({dt_s} s)")
-    return np.arange(n + 1) * dt_s
-
-
-def reference_trajectory(
-    airframe: Airframe, trajectory: Trajectory, dt_s: float, duration_s: float | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(t, X0, U0)``: the flat reference sampled at ``t_k = k dt_s``, ``k = 0 .. N``.
-
-    ``N = round(duration_s / dt_s)`` (``duration_s`` defaults to the trajectory's). Each
-    sample is the trajectory's ``reference(t_k)`` (the active segment's one-sided values
-    at a boundary, the hold after the end) mapped through flatness (see
-    :func:`flat_reference`).
-    """
-    t = _sample_times(trajectory, dt_s, duration_s)
-    ref = flat_reference(airframe, sample_flat_outputs(trajectory, t), t)
-    return ref.t, ref.x0, ref.u0
-
-
-# --- design ------------------------------------------------------------------------------
-
-
-DISCRETIZATIONS = ("zoh", "expm", "euler")
-
-
-def _zoh_series(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order hold by the truncated series, batched, with scaling and squaring.
-
-    ``expm([[A, B], [0, 0]] h) = [[e^Ah, Phi B h], [0, I]]`` with
-    ``Phi = sum_k (A h)^k / (k+1)!`` (Horner), ``e^Ah = I + A h Phi``. The series is cut
-    where the next term is below double precision for the largest ``|A h|`` of the batch
-    (``h = dt / 2^s`` with ``|A h| <= 0.5``), then squared back ``s`` times:
-    ``A_2h = A_h A_h``, ``B_2h = A_h B_h + B_h``. Same result as ``scipy.linalg.expm``
-    of the augmented matrix (to ~1e-15) at a tenth of the cost, since the rows of ``B``
-    (``1/I ~ 7e4``) do not enter the truncation error.
-    """
-    nx = a.shape[-1]
-    eye = np.eye(nx)
-    norm = float(np.abs(a).sum(axis=-1).max()) * dt_s if a.size else 0.0  # max inf-norm
-    squarings = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
-    h = dt_s / 2.0**squarings
-    mh = a * h
-    norm_h = norm / 2.0**squarings
-    terms, bound = 1, norm_h
-    while bound > 1e-17 and terms < 30:  # next term ~ |Ah|^(n+1) / (n+2)!
-        terms += 1
-        bound *= norm_h / (terms + 1)
-    phi = np.broadcast_to(eye, a.shape).copy()
-    for k in range(terms, 0, -1):
-        phi = mh @ phi
-        phi /= k + 1
-        phi += eye
-    ad = mh @ phi
-    ad += eye
-    bd = (phi @ b) * h
-    for _ in range(squarings):
-        bd = ad @ bd + bd
-        ad = ad @ ad
-    return ad, bd
-
-
-def discretize(a: np.ndarray, b: np.ndarray, dt_s: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
-    """``(A_d, B_d)`` of (batched) ``A, B`` over ``dt_s``.
-
-    ``"zoh"``: zero-order hold by the series (:func:`_zoh_series`); ``"expm"``: the same
-    with ``scipy.linalg.expm`` of the augmented matrix (the reference); ``"euler"``: first
-    order, ``I + A dt`` and ``B dt``.
-    """
-    nx, nu = a.shape[-1], b.shape[-1]
-    if method == "zoh":
-        return _zoh_series(a, b, dt_s)
-    if method == "expm":
-        import scipy.linalg
-
-        aug = np.zeros((*a.shape[:-2], nx + nu, nx + nu))
-        aug[..., :nx, :nx] = a * dt_s
-        aug[..., :nx, nx:] = b * dt_s
-        e = scipy.linalg.expm(aug)
-        return e[..., :nx, :nx], e[..., :nx, nx:]
-    if method == "euler":
-        return np.eye(nx) + a * dt_s, b * dt_s
-    raise ValueError(f"unknown discretisation {method!r}; use one of {', '.join(DISCRETIZATIONS)}")
-
-
-def riccati_recursion(
-    ad: np.ndarray, bd: np.ndarray, qd: np.ndarray, rd: np.ndarray, p_final: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Backward discrete Riccati recursion over ``N`` steps from ``P_N = p_final``.
-
-    With ``P = P_{k+1}``: ``K_k = (R + B^T P B)^-1 B^T P A`` (a Cholesky solve, never an
-    inverse) and ``P_k = Q + A^T (P A - P B K_k)``, symmetrised. Returns ``K`` (N, nu, nx)
-    and ``P_0``.
-
-    The solve is LAPACK ``?posv``, the routine ``scipy.linalg.solve(..., assume_a="pos")``
-    runs, called directly: scipy's wrapper spends ~30 us per call checking arguments
-    (3/4 of the whole recursion at 1000 steps), the 4x4 solve itself ~2 us. If ``?posv``
-    reports the matrix not positive definite, that step falls back to
-    ``scipy.linalg.solve`` (general LU).
-    """
-    import scipy.linalg
-
-    n, nx, nu = ad.shape[0], ad.shape[1], bd.shape[2]
-    (posv,) = scipy.linalg.get_lapack_funcs(("posv",), (ad,))
-    gains = np.empty((n, nu, nx))
-    p = np.array(p_final, dtype=float)
-    a_t = np.ascontiguousarray(ad.transpose(0, 2, 1))
-    b_t = np.ascontiguousarray(bd.transpose(0, 2, 1))
-    for k in range(n - 1, -1, -1):
-        a, b, bt = ad[k], bd[k], b_t[k]
-        btp = bt @ p  # B^T P = (P B)^T
-        pa = p @ a
-        g = bt @ pa  # B^T P A
-        s = btp @ b
-        s += rd
-        _, kk, info = posv(s, g)
-        if info != 0:
-            kk = scipy.linalg.solve(rd + btp @ b, g)
-        gains[k] = kk
-        pa -= btp.T @ kk
-        p = a_t[k] @ pa
-        p += p.T
-        p *= 0.5
-        p += qd
-    return gains, p
 
 
 @dataclass
@@ -565,9 +174,9 @@ class TVLQRDesign:
         clock = time.perf_counter
         t_start = clock()
         dt = 1.0 / rate_hz
-        q = np.diag(np.asarray(q_diag, dtype=float))
+        q = np.diag(well_posed_state_weights(q_diag, "lqr.q_diag"))
         r = np.diag(np.asarray(r_diag, dtype=float))
-        t = _sample_times(trajectory, dt, duration_s)
+        t = sample_times(trajectory, dt, duration_s)
         ref = flat_reference(airframe, sample_flat_outputs(trajectory, t), t)
         t_ref = clock()
         a, b = linearize(airframe, ref.x0[:-1], ref.u0[:-1])
@@ -649,7 +258,7 @@ class TVLQR:
         self,
         airframe: Airframe,
         trajectory: Trajectory | None,
-        q_diag=None,
+        q_diag,
         r_diag=None,
         *,
         rate_hz: float = 100.0,
@@ -660,10 +269,7 @@ class TVLQR:
         method: str = "zoh",
         defer_held_designs: bool = False,
     ) -> None:
-        if q_diag is None:
-            from flightctl.params import load_flight_params  # lazy: params imports controllers
-
-            q_diag = load_flight_params().lqr.q_diag
+        q_diag = well_posed_state_weights(q_diag, "lqr.q_diag")
         if r_diag is None:
             r_diag = DEFAULT_R_DIAG
         self.airframe = airframe
@@ -720,7 +326,7 @@ class TVLQR:
     @property
     def off_tick_designer(self) -> TVLQR | None:
         """This controller if it has design work an owner may do off the tick (setpoint mode:
-        :meth:`pending_designs`), else None; :class:`~flightctl.pipeline.ControlPipeline`
+        :meth:`pending_designs`), else None; :class:`~flightctl.controllers.pipeline.ControlPipeline`
         reads it (through wrappers) into ``pipeline.designer``."""
         return self if self.design is None else None
 

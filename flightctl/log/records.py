@@ -19,10 +19,11 @@ except ImportError:  # pragma: no cover - a dependency; json is the fallback
     orjson = None
 
 from flightctl.log.schemas import BODY_FRAME, WORLD_FRAME, log_level
-from flightctl.types import AttitudeTarget, Reference, VehicleState, Wrench
-from sim_bridge import wire
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
+from flightctl.mavlink import wire
+from flightctl.mavlink.framing import next_marker
 
-_MARKER_V2, _MARKER_V1 = 0xFD, 0xFE
+from flightctl.mavlink.framing import MARKER_V1 as _MARKER_V1, MARKER_V2 as _MARKER_V2  # noqa: E402
 
 
 class Tick(NamedTuple):
@@ -233,7 +234,7 @@ class FrameSplitter:
                     break
                 length = 8 + buf[i + 1]
             else:
-                nxt = _next_marker(buf, i + 1)
+                nxt = next_marker(buf, i + 1)
                 frames.append(bytes(buf[i:nxt]))  # garbage, logged as BAD_DATA
                 i = nxt
                 continue
@@ -255,12 +256,6 @@ def split_datagram(data: bytes) -> tuple[list[bytes], bytes]:
     return frames, bytes(splitter._buf)
 
 
-def _next_marker(buf: bytearray, start: int) -> int:
-    a, b = buf.find(_MARKER_V2, start), buf.find(_MARKER_V1, start)
-    found = [x for x in (a, b) if x >= 0]
-    return min(found) if found else len(buf)
-
-
 def frame_header(frame: bytes) -> tuple[int, int, int]:
     """``(msgid, sysid, compid)`` from a frame's header; msgid -1 if it is not a frame."""
     if len(frame) >= 12 and frame[0] == _MARKER_V2:
@@ -275,7 +270,7 @@ def message_name(msgid: int) -> str:
     return cls.msgname if cls is not None else ("BAD_DATA" if msgid < 0 else f"UNKNOWN_{msgid}")
 
 
-#: The daemon's 50 Hz telemetry: decoded by sim_bridge.wire's codecs (one struct call, CRC
+#: The daemon's 50 Hz telemetry: decoded by flightctl.mavlink.wire's codecs (one struct call, CRC
 #: checked, the same dict as pymavlink's: tests/test_wire.py) rather than pymavlink's parser,
 #: which took a tenth of the writer's time for these frames alone.
 _FIELD_CODECS = {codec.msgid: codec for codec in wire.TELEMETRY}

@@ -30,7 +30,7 @@ __all__ = [
 
 @functools.cache
 def _cached(path: str, airframe_path: str) -> tuple[Plan, PlannedTrajectory]:
-    from sim_bridge.airframe import load_airframe
+    from flightctl.core.airframe import load_airframe
 
     airframe = load_airframe(airframe_path)
     result = plan(load_scenario(path, airframe), airframe)
@@ -38,7 +38,7 @@ def _cached(path: str, airframe_path: str) -> tuple[Plan, PlannedTrajectory]:
 
 
 def _key(path: str | Path) -> tuple[str, str]:
-    from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH
+    from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH
 
     return str(Path(path).resolve()), str(Path(DEFAULT_AIRFRAME_PATH).resolve())
 

@@ -85,10 +85,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from flightctl.controllers.tvlqr import FlatReference, dynamics, flat_reference
-from flightctl.types import ZERO3, Reference
-from sim_bridge.airframe import Airframe
-from sim_bridge.rotation import Vec3
+from flightctl.models.dynamics import dynamics
+from flightctl.models.flatness import FlatReference, flat_reference
+from flightctl.core.types import ZERO3, Reference
+from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import Vec3
 
 __all__ = [
     "CLEARANCE_CHECK_DT_S",
@@ -495,7 +496,7 @@ class Plan:
 
     ``t`` (N+1,) knots; ``chain`` (N+1, 12) ``[p v a j]`` and ``snap`` (N, 3): the planner's
     variables. ``state`` (N+1, 12) and ``input`` (N+1, 4): the quadrotor's by flatness, in
-    the order of :data:`flightctl.design.STATE_NAMES` (Euler angles and Euler-angle rates)
+    the order of :data:`flightctl.models.dynamics.STATE_NAMES` (Euler angles and Euler-angle rates)
     and ``[thrust N, tau_roll, tau_pitch, tau_yaw N m]``; at knot ``k < N`` the input is the
     one at the start of segment ``k``, at ``N`` the final hold's (hover). ``rounds``: one
     :class:`DDPResult` per penalty round.

@@ -2,7 +2,7 @@
 
 * ``plan.npz``: ``t`` (N+1,) knots (s); ``state`` (N+1, 12) and ``input`` (N+1, 4), the
   quadrotor's by flatness (``state_names``, ``input_names``: the order of
-  :data:`flightctl.design.STATE_NAMES`, thrust N and torques N m); ``flat`` (N+1, 18) the
+  :data:`flightctl.models.dynamics.STATE_NAMES`, thrust N and torques N m); ``flat`` (N+1, 18) the
   flat outputs ``[p v a j s, yaw, yaw', yaw'']`` at the knots; ``chain`` (N+1, 12) and
   ``snap`` (N, 3), the planner's own variables (enough to rebuild the exact path).
 * ``plan_summary.json``: :meth:`~flightctl.planning.ddp.Plan.summary` plus the open-loop
@@ -17,7 +17,7 @@ import pathlib
 
 import numpy as np
 
-from flightctl.design import INPUT_NAMES, STATE_NAMES
+from flightctl.models.dynamics import INPUT_NAMES, STATE_NAMES
 from flightctl.planning.ddp import Plan, resimulate
 
 __all__ = ["write_plan"]

@@ -1,6 +1,6 @@
 """Obstacle-course scenarios from YAML (schema: ``params/obstacles.yaml``), validated once.
 
-Every problem is a :class:`~sim_bridge.paramfile.ParamError` naming the file, the dotted key
+Every problem is a :class:`~flightctl.core.paramfile.ParamError` naming the file, the dotted key
 (``obstacles[1].radius_m``) and the rule, e.g.::
 
     params/obstacles.yaml: obstacles[0].radius_m: must be > 0 (got -0.3)
@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from flightctl.planning.ddp import CostWeights, Obstacle, Scenario, SolverOptions
-from sim_bridge.airframe import PARAMS_DIR, Airframe
-from sim_bridge.paramfile import Section, apply_overrides, load_yaml_mapping
+from flightctl.core.paramfile import PARAMS_DIR
+from flightctl.core.airframe import Airframe
+from flightctl.core.paramfile import Section, apply_overrides, load_yaml_mapping
 
 DEFAULT_SCENARIO_PATH = PARAMS_DIR / "obstacles.yaml"
 #: More knots than this would take minutes to plan (the default has 300).
@@ -118,7 +119,7 @@ def load_scenario(
 ) -> Scenario:
     """Load and validate a scenario file (``airframe`` defaults to ``params/crazyflie.yaml``)."""
     if airframe is None:
-        from sim_bridge.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
+        from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe
 
         airframe = load_airframe(DEFAULT_AIRFRAME_PATH)
     source = str(path)

@@ -27,8 +27,8 @@ import enum
 import math
 from dataclasses import dataclass, field
 
-from flightctl.types import ZERO3, AttitudeTarget, Reference, VehicleState, fast_new
-from sim_bridge.rotation import Vec3, quat_multiply, quat_to_euler
+from flightctl.core.types import ZERO3, AttitudeTarget, Reference, VehicleState, fast_new
+from flightctl.core.rotation import Vec3, quat_multiply, quat_to_euler
 
 # MAV_RESULT
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4

@@ -26,7 +26,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from flightctl.flight import Setup, build_pipeline  # noqa: E402
+from flightctl.params import Setup  # noqa: E402
+from flightctl.controllers.pipeline import build_pipeline  # noqa: E402
 from flightctl.log.process import FlightLog  # noqa: E402
 from flightctl.log.records import flat_tick_of  # noqa: E402
 from flightctl.log.writer import log_file_name  # noqa: E402
@@ -41,11 +42,11 @@ from flightctl.service.commander import (  # noqa: E402
 )
 from flightctl.service.parameters import ParameterService  # noqa: E402
 from flightctl.service.timing import LoopStats, PreciseTicker  # noqa: E402
-from flightctl.types import AttitudeTarget, VehicleState  # noqa: E402
-from sim_bridge import eventloop, wire  # noqa: E402
-from sim_bridge.frames import world_vector  # noqa: E402
-from sim_bridge.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
-from sim_bridge.server import FrameReader  # noqa: E402
+from flightctl.core.types import AttitudeTarget, VehicleState  # noqa: E402
+from flightctl.mavlink import eventloop, wire  # noqa: E402
+from flightctl.core.frames import world_vector  # noqa: E402
+from flightctl.core.rotation import IDENTITY_Q, quat_to_euler  # noqa: E402
+from flightctl.mavlink.framing import FrameReader  # noqa: E402
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
 #: The largest simulator read the compiled step path takes (a step is ~400 bytes).
@@ -235,7 +236,7 @@ class Daemon:
         self.sim_mav.robust_parsing = True
         self.links: list[Link] = []
         # The 50 Hz and 10 Hz streams are packed together by one compiled call per link
-        # (sim_bridge.wire.FrameBatch: Codec.pack's bytes; pymavlink's encoders took ~50 us a
+        # (flightctl.mavlink.wire.FrameBatch: Codec.pack's bytes; pymavlink's encoders took ~50 us a
         # burst); their fields come from telemetry_fields.
         self.telemetry_frames = wire.FrameBatch(wire.TELEMETRY)
         self._ned_of: tuple = (None, None)  # (state, its NED/FRD attitude and position): once per state

@@ -1,6 +1,6 @@
 """The MAVLink edge: decoded MAVLink fields <-> internal typed values.
 
-Every NED/FRD quantity crosses into ENU/FLU here, once, through :mod:`sim_bridge.frames`.
+Every NED/FRD quantity crosses into ENU/FLU here, once, through :mod:`flightctl.core.frames`.
 Functions take and return plain values so they can be tested without sockets.
 """
 
@@ -11,9 +11,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from flightctl.types import AttitudeTarget, Reference, VehicleState, fast_new
-from sim_bridge import wire
-from sim_bridge.frames import (
+from flightctl.core.types import AttitudeTarget, Reference, VehicleState, fast_new
+from flightctl.mavlink import wire
+from flightctl.core.frames import (
     attitude_enu_from_ned,
     attitude_ned_from_enu,
     body_vector,
@@ -21,8 +21,8 @@ from sim_bridge.frames import (
     world_vector,
     yaw_enu_from_ned,
 )
-from sim_bridge.jit import kernel
-from sim_bridge.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
+from flightctl.core.jit import kernel
+from flightctl.core.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
 IGNORE_POSITION = 0b111
@@ -61,7 +61,7 @@ def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
     step: ODOMETRY's LOCAL_NED position, quaternion, body-FRD velocity and rates in; position,
     velocity, attitude (ENU/FLU) and body rates (FLU) out, as ``out[1:14]``. The
     normalisation, ``R(q) v`` and the frame change (a fixed signed permutation of the
-    quaternion's components, :func:`~sim_bridge.frames.swap_attitude`) operation for
+    quaternion's components, :func:`~flightctl.core.frames.swap_attitude`) operation for
     operation, so the result is the composition's to the bit (tests/test_edge.py). False,
     writing nothing, for a zero or NaN quaternion (whose norm is not > 0); an infinite
     component gives a NaN attitude, as the composition does."""
@@ -92,7 +92,7 @@ ODOMETRY_OFFSETS = np.array([int(row[2]) for field in (0, *_ODOMETRY_STATE_FIELD
                              for row in wire.ODOMETRY.layout[1:] if row[0] == field], dtype=np.int64)
 
 
-#: HIL_ACTUATOR_CONTROLS' layout (sim_bridge.wire.Codec.layout), for actuator_frame
+#: HIL_ACTUATOR_CONTROLS' layout (flightctl.mavlink.wire.Codec.layout), for actuator_frame
 ACTUATOR_LAYOUT = wire.HIL_ACTUATOR_CONTROLS.layout
 #: The size of the buffer actuator_frame writes into: an untruncated frame
 ACTUATOR_FRAME_BYTES = wire.HEADER_LEN + wire.HIL_ACTUATOR_CONTROLS.payload_len + wire.CRC_LEN
@@ -110,7 +110,7 @@ def actuator_frame(c1, c2, c3, c4, armed, lockstep, time_usec, seq, sysid, compi
     commands ``c1..c4`` (normalised speed) while armed, all zero while not; mode
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, with SAFETY_ARMED while armed; flags bit 0 lockstep;
     ``time_usec`` the simulator's step being answered. ``values`` (:func:`actuator_values`)
-    is the scratch the frame is packed from by :func:`sim_bridge.wire.pack_frame` with
+    is the scratch the frame is packed from by :func:`flightctl.mavlink.wire.pack_frame` with
     ``layout`` (:data:`ACTUATOR_LAYOUT`) into ``out`` (at least :data:`ACTUATOR_FRAME_BYTES`):
     the frame ``Codec.pack`` writes for the same fields (tests/test_edge.py)."""
     if armed:
@@ -138,7 +138,7 @@ SIM_SKIP_TABLE = np.array([i in SIM_IGNORED_IDS for i in range(max(SIM_IGNORED_I
 @kernel("int64(uint8[::1], int64, boolean[::1], int64[::1], float64[::1], uint64[::1])")
 def sim_step_state(buf, n, skip, offsets, out, time_usec):
     """A simulator step's bytes ``buf[:n]`` straight to the vehicle state: when they are one
-    CRC-valid ODOMETRY among frames the daemon skips (:func:`sim_bridge.wire.lone_frame`),
+    CRC-valid ODOMETRY among frames the daemon skips (:func:`flightctl.mavlink.wire.lone_frame`),
     its time into ``time_usec[0]`` (us), :func:`odometry_state` into ``out``, and 1; 0 when
     the bytes need the general parser; -1 for a zero or NaN quaternion."""
     at = _lone_frame(buf, n, skip, _ODOMETRY_ID, _ODOMETRY_CRC_EXTRA, _ODOMETRY_PAYLOAD)

@@ -30,7 +30,7 @@ import yaml
 
 from flightctl.params import flight_params_from_mapping
 from flightctl.service.parameters import CONTROLLER_CHOICES, PARAMETERS, ParamSpec, check_value
-from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping, parse_yaml
+from flightctl.core.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping, parse_yaml
 
 CONTROLLER_KEY, SERVICE_KEY = "controller", "service"
 _SERVICE_SPECS = {spec.yaml_key[len(SERVICE_KEY) + 1:]: spec for spec in PARAMETERS

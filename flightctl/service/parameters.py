@@ -17,7 +17,7 @@ Applying a change, never mid-tick: the service runs inside ``Daemon.on_gcs_messa
 asyncio loop, which only runs between control ticks (lockstep ticks run in the simulator
 frame handler, real-time ticks are handed to the same loop). Commander parameters replace
 ``commander.params`` whole. Flight parameters build a whole new pipeline with
-:func:`flightctl.flight.build_pipeline` and swap ``daemon.pipeline`` in one assignment; the
+:func:`flightctl.controllers.pipeline.build_pipeline` and swap ``daemon.pipeline`` in one assignment; the
 motor-lag model state and the integral are carried over so the swap is bumpless. For the
 LQR the build solves the Riccati equation (a few ms), so it runs in the loop's default
 executor (off the tick) and the finished pipeline is swapped in by a done-callback that runs
@@ -41,24 +41,28 @@ import struct
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+from flightctl.controllers.registry import REGISTRY, by_ctrl_sel
 from flightctl.params import FlightParams, Rates
 from flightctl.service.commander import SEVERITY_INFO, SEVERITY_WARNING, ServiceParams
 
 if TYPE_CHECKING:
-    from flightctl.flight import Setup
+    from flightctl.params import Setup
 
 MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32 = 6, 9
 TYPE_CODES = {"INT32": MAV_PARAM_TYPE_INT32, "REAL32": MAV_PARAM_TYPE_REAL32}
-#: CTRL_SEL's values, in order.
-CONTROLLER_CHOICES = ("pd", "luukkonen-pd", "lqr", "se3", "mpc", "feedback-linearization", "tvlqr", "nmpc")  # append only
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+#: CTRL_SEL's values, in order, from the controller table (each row's ``ctrl_sel``).
+CONTROLLER_CHOICES = tuple(by_ctrl_sel()[i] for i in sorted(by_ctrl_sel()))
+if CONTROLLER_CHOICES != tuple(by_ctrl_sel()[i] for i in range(len(CONTROLLER_CHOICES))):
+    raise RuntimeError(f"CTRL_SEL values must be 0..n-1 without gaps: {by_ctrl_sel()}")
 #: Controllers whose build solves a design problem (Riccati, a QP's setup: milliseconds to
 #: tens of them): built in the executor and swapped in whole when done, never on a tick.
-DESIGNED_OFF_TICK = ("lqr", "tvlqr", "mpc", "nmpc")  # nmpc: CasADi builds its solver in ~2 s
-LQR_USERS = ("lqr", "tvlqr", "mpc", "nmpc")  # pipelines built from the lqr: weights (the MPCs' fallback is the hover LQR)
+DESIGNED_OFF_TICK = tuple(name for name, spec in REGISTRY.items() if spec.designed_off_tick)
+#: Pipelines built from the ``lqr:`` weights (the MPCs' fallback is the hover LQR).
+LQR_USERS = tuple(name for name, spec in REGISTRY.items() if spec.uses_lqr_weights)
 #: Controllers the real-time loop cannot run: a solve longer than the attitude period would
 #: stall it (lockstep is fine: the simulator waits for each answer).
-LOCKSTEP_ONLY = {"nmpc": "nmpc's solves take 8-22 ms here, longer than a 2 ms attitude period: it flies in lockstep only"}
+LOCKSTEP_ONLY = {name: spec.lockstep_only for name, spec in REGISTRY.items() if spec.lockstep_only}
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
       for i, n in enumerate(_R_NAMES)),
     *_axes("INT_KI", "integral.ki", "X Y Z", "1/s^3", 0.0, 100.0, "Integral gain (every controller)"),
     ParamSpec("CTRL_SEL", "controller", "INT32", "", 0, len(CONTROLLER_CHOICES) - 1,
-              "Controller: 0 pd, 1 luukkonen-pd, 2 lqr, 3 se3, 4 mpc, 5 feedback-linearization, 6 tvlqr, 7 nmpc",
+              "Controller: " + ", ".join(f"{i} {name}" for i, name in enumerate(CONTROLLER_CHOICES)),
               read_only_when_armed=True),
     ParamSpec("RATE_ATT_HZ", "rates_hz.attitude", "INT32", "Hz", 50, 1000,
               "Attitude loop rate; divides physics, multiple of position", read_only_when_armed=True),
@@ -420,7 +424,7 @@ class ParameterService:
         params = self.store.flight_params()
         controller = self.store.controller
         rates_changed = spec.yaml_key.startswith("rates_hz.")
-        from flightctl.flight import build_pipeline
+        from flightctl.controllers.pipeline import build_pipeline
 
         try:
             fallback = build_pipeline("pd", d.airframe, params)
@@ -438,7 +442,7 @@ class ParameterService:
             d.pipeline = self._carry_over(d.pipeline, new_pipeline)
             d.options.controller = controller
             # What the new design built (and any solver it imported) joins the start-up heap
-            # out of the collector's reach (sim_bridge.eventloop.freeze_startup_heap); no
+            # out of the collector's reach (flightctl.mavlink.eventloop.freeze_startup_heap); no
             # collection here, on the loop's thread.
             gc.freeze()
 
@@ -449,7 +453,7 @@ class ParameterService:
         return None
 
     def _build_off_tick(self, controller: str, params: FlightParams, spec: ParamSpec, old_value, commit) -> None:
-        from flightctl.flight import build_pipeline
+        from flightctl.controllers.pipeline import build_pipeline
 
         d = self.daemon
         generation = self.generation

@@ -29,8 +29,8 @@ from math import sqrt as _sqrt
 
 import numpy as np
 
-from flightctl.types import MotorCommand, Wrench
-from sim_bridge.airframe import Airframe
+from flightctl.core.types import MotorCommand, Wrench
+from flightctl.core.airframe import Airframe
 
 
 class Mixer:

@@ -1,6 +1,6 @@
 """Typed values passed between the flight-control modules.
 
-Frames and units follow :mod:`sim_bridge.rotation`: world z up, body FLU, SI units,
+Frames and units follow :mod:`flightctl.core.rotation`: world z up, body FLU, SI units,
 quaternions ``(w, x, y, z)`` rotating body to world. NamedTuples are used because they are
 immutable, typed and cheap to build on every control tick.
 
@@ -10,9 +10,9 @@ here): a velocity-only reference has ``position_m=None``.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, runtime_checkable
 
-from sim_bridge.rotation import Quat, Vec3
+from flightctl.core.rotation import Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
@@ -70,3 +70,17 @@ class MotorCommand(NamedTuple):
 
     rotor_speed_rad_s: tuple[float, float, float, float]
     saturated: bool
+
+
+@runtime_checkable
+class Trajectory(Protocol):
+    """Anything that yields a :class:`Reference` for a time since start."""
+
+    @property
+    def duration_s(self) -> float:
+        """Time after which the reference holds still (runs may last longer)."""
+        ...
+
+    def reference(self, t_s: float) -> Reference:
+        """Flat-output reference at ``t_s`` seconds since the trajectory started."""
+        ...

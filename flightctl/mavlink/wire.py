@@ -27,7 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_bridge.jit import kernel  # noqa: E402
+from flightctl.core.jit import kernel  # noqa: E402
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
@@ -259,7 +259,7 @@ def lone_frame(buf, n, skip, msgid, crc_extra, payload_len):
     """Where the one frame of ``msgid`` starts in ``buf[:n]``, when ``buf[:n]`` is exactly
     whole unsigned MAVLink 2 frames: that one CRC-valid and no longer than ``payload_len``,
     the others of ids marked in ``skip`` (taken by their length, as
-    :class:`~sim_bridge.server.FrameReader` skips them while in sync). Otherwise -1, and the
+    :class:`~flightctl.mavlink.framing.FrameReader` skips them while in sync). Otherwise -1, and the
     caller parses the bytes the general way: this is the fast path for a simulator's step."""
     i, found = 0, -1
     while i < n:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bridge.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping
+from flightctl.core.paramfile import PARAMS_DIR, ParamError, Section, apply_overrides, load_yaml_mapping
 
 LAYOUTS = ("x", "plus")
 INERTIA_TRIANGLE_TOLERANCE = 1.05  # allow 5 % measurement error in I_a <= I_b + I_c
@@ -158,5 +158,4 @@ def load_airframe(path: str | Path, overrides: Iterable[str] = ()) -> Airframe:
     return airframe_from_mapping(data, source)
 
 
-PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 DEFAULT_AIRFRAME_PATH = PARAMS_DIR / "crazyflie.yaml"

@@ -7,7 +7,7 @@ and the robustness cases the seeds leave as future work, each on the constant-ra
 a plant 20 % heavier than the controllers' model, motors with a 0.072 s time constant
 (known to the controllers, as on a real build), and a 1-cosine gust.
 
-Each flight is an in-process lockstep simulation (:func:`flightctl.flight.fly`), so the
+Each flight is an in-process lockstep simulation (:func:`flightctl.sim.flight.fly`), so the
 tracking numbers are deterministic: the same on every run and machine, whatever the number
 of parallel workers. Only the compute-time columns are measurements of the machine.
 
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from sim_bridge.plant import Wind
-from sim_bridge.rotation import Vec3
+from flightctl.core.rotation import Vec3
 
 _DIAGONAL = (1.0 / math.sqrt(3.0), -1.0 / math.sqrt(3.0), 1.0 / math.sqrt(3.0))
 
@@ -116,7 +116,8 @@ def _solver_failures(diagnostics: dict) -> int | None:
 
 def fly_scenario(controller: str, scenario: Scenario, gains_path: str | None = None, keep_arrays: bool = False):
     """Fly ``controller`` on ``scenario``; return ``(Outcome, FlightResult or None)``."""
-    from flightctl.flight import fly, load_setup
+    from flightctl.sim.flight import fly
+    from flightctl.params import load_setup
 
     outcome = Outcome(controller, scenario.name)
     try:

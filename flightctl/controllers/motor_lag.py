@@ -1,17 +1,10 @@
-"""One control tick: controller -> mixer -> motor-lag compensation -> rotor speed commands.
-
-The in-process runner and the MAVLink daemon both run exactly this, so a flight flown
-either way uses the same math.
-"""
+"""Motor-lag compensation: a lead on the rotor speed commands through a first-order motor model."""
 
 from __future__ import annotations
 
 import math
 
-from flightctl.controllers.base import Controller
-from flightctl.mixer import Mixer
-from flightctl.types import MotorCommand, Reference, VehicleState, Wrench, fast_new
-from sim_bridge.airframe import Airframe
+from flightctl.core.airframe import Airframe
 
 
 class MotorLagCompensator:
@@ -51,36 +44,3 @@ class MotorLagCompensator:
         c4 = 0.0 if c4 < 0.0 else w_max if c4 > w_max else c4
         self._w_hat = (c1 + (h1 - c1) * decay, c2 + (h2 - c2) * decay, c3 + (h3 - c3) * decay, c4 + (h4 - c4) * decay)
         return (c1, c2, c3, c4)
-
-
-class ControlPipeline:
-    """Controller, mixer and lag compensation for one vehicle, stepped at the attitude rate."""
-
-    def __init__(self, controller: Controller, mixer: Mixer, lag: MotorLagCompensator) -> None:
-        self.controller = controller
-        self.mixer = mixer
-        self.lag = lag
-        self.last_wrench = Wrench(mixer.airframe.weight_n, (0.0, 0.0, 0.0))
-        #: The controller part with design work its owner may do off the tick (a TVLQR flying
-        #: held setpoints: TVLQR.pending_designs), or None: what the daemon checks once a tick.
-        #: Read through wrappers (IntegralAction forwards attributes to the controller inside).
-        self.designer = getattr(controller, "off_tick_designer", None)
-        #: The schedule of a position loop slower than the tick (pd's 100 Hz), or None when the
-        #: controller closes position and attitude in the one tick (lqr, tvlqr, luukkonen, ...).
-        self.outer_divider = getattr(controller, "outer_loop_divider", None)
-
-    def reset(self) -> None:
-        self.controller.reset()
-        self.lag.reset()
-
-    def new_setpoint(self) -> None:
-        """Tell a controller with a decimated outer loop that its reference just changed."""
-        hook = getattr(self.controller, "new_setpoint", None)
-        if hook is not None:
-            hook()
-
-    def step(self, t_s: float, state: VehicleState, reference: Reference) -> MotorCommand:
-        wrench = self.controller.update(t_s, state, reference)
-        self.last_wrench = wrench
-        speeds, saturated = self.mixer.rotor_speeds_rad_s(wrench)
-        return fast_new(MotorCommand, (self.lag.update(speeds), saturated))

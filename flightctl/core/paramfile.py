@@ -9,6 +9,7 @@ the rule that was broken, e.g.::
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import re
 from collections.abc import Iterable, Mapping
@@ -16,6 +17,19 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+
+def _defaults_dir() -> Path:
+    """The folder of the shipped parameter files: the package ``flightctl.defaults`` (the
+    repository's top-level ``params/``), wherever flightctl is installed."""
+    folder = importlib.resources.files("flightctl.defaults")
+    if not isinstance(folder, Path):  # a zipped install: every file is read by path here
+        raise RuntimeError(f"flightctl's parameter files are not on disk ({folder}); install it unzipped")
+    return folder
+
+
+#: Where the default airframe, gains, presets and scenario files are.
+PARAMS_DIR = _defaults_dir()
 
 
 class ParamError(ValueError):

@@ -1,7 +1,7 @@
 """The wire edge's frame conversions: MAVLink NED / FRD <-> internal ENU / FLU.
 
 Inside flightctl and sim_bridge the world frame is ENU (x east, y north, z up) and the body
-frame FLU (x forward, y left, z up); see :mod:`sim_bridge.rotation`. MAVLink's local frame
+frame FLU (x forward, y left, z up); see :mod:`flightctl.core.rotation`. MAVLink's local frame
 is NED (x north, y east, z down) and its body frame FRD. Every process converts exactly
 once, where a MAVLink message is built or parsed, with these functions.
 
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import math
 
-from sim_bridge.jit import kernel
-from sim_bridge.rotation import Quat, Vec3, quat_multiply, wrap_pi
+from flightctl.core.jit import kernel
+from flightctl.core.rotation import Quat, Vec3, quat_multiply, wrap_pi
 
 _S = math.sqrt(0.5)
 # Rotation taking NED coordinates to ENU: 180 deg about the axis (1, 1, 0)/sqrt(2).

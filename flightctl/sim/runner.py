@@ -15,11 +15,11 @@ from itertools import chain
 
 import numpy as np
 
-from flightctl.pipeline import ControlPipeline
+from flightctl.controllers.pipeline import ControlPipeline
 from flightctl.trajectories import Trajectory
-from flightctl.types import Reference, VehicleState, fast_new
+from flightctl.core.types import Reference, VehicleState, fast_new
 from sim_bridge.plant import ExitStatus, Quadrotor
-from sim_bridge.rotation import IDENTITY_Q, Vec3
+from flightctl.core.rotation import IDENTITY_Q, Vec3
 
 
 @dataclass
