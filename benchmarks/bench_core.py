@@ -36,9 +36,23 @@ from _timing import per_call_distribution_us, per_call_us  # noqa: E402
 
 CONTROLLERS = ("pd", "luukkonen-pd", "lqr")
 PACKAGES = ("flightctl", "sim_bridge")
-MODULES = ("flightctl.sim.flight", "flightctl.controllers", "flightctl.params", "flightctl.sim.runner",
-           "flightctl.trajectories", "flightctl.core.types", "sim_bridge.plant")
+#: The modules a tree is measured through, each with the name it had before the packages were
+#: reorganised (flightctl.sim, flightctl.core), so a baseline checkout of either layout loads.
+MODULES = (("flightctl.sim.flight", "flightctl.flight"), ("flightctl.controllers",), ("flightctl.params",),
+           ("flightctl.sim.runner", "flightctl.runner"), ("flightctl.trajectories",),
+           ("flightctl.core.types", "flightctl.types"), ("sim_bridge.plant",))
 FLOWN_TICKS = 6000  # the 12 s circle at 500 Hz
+
+
+def _import_first(names: tuple[str, ...]) -> types.ModuleType:
+    """The first of ``names`` that the tree has (a module's current name, then its older one)."""
+    for name in names[:-1]:
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if not name.startswith(str(exc.name)):
+                raise  # the module exists but something it imports does not
+    return importlib.import_module(names[-1])
 
 
 def load_tree(root: Path | None) -> types.SimpleNamespace:
@@ -49,7 +63,7 @@ def load_tree(root: Path | None) -> types.SimpleNamespace:
     if root is not None:
         sys.path.insert(0, str(root))
     try:
-        mods = {name: importlib.import_module(name) for name in MODULES}
+        mods = {names[0]: _import_first(names) for names in MODULES}
     finally:
         if root is not None:
             sys.path.remove(str(root))

@@ -13,8 +13,9 @@ import numpy as np
 #: stability boundary (``s = 0``, ``z = 1``): the Riccati equation then has no stabilising
 #: solution, and whether LAPACK still returns a finite one is luck of the machine (it did on
 #: one CPU and raised on another). A zero weight is therefore raised to this fraction of the
-#: largest weight, with a warning. For the shipped MPC weights that puts the unweighted mode's
-#: discrete pole at 0.977 (1.0 unfloored); the shipped LQR weights have no zero.
+#: largest weight, with a warning. With the shipped MPC weights and x or yaw zeroed, that puts
+#: the unweighted mode's discrete pole at 0.9994 or 0.977 (1.0 unfloored): four orders of
+#: magnitude further from the unit circle than rounding reaches. The shipped weights have no zero.
 MIN_STATE_WEIGHT_FRACTION = 1.0e-6
 
 
