@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import site
 import subprocess
 import sys
 import venv
+import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,8 +32,13 @@ def _run(command: list[str], cwd: Path, timeout: float = 600.0) -> subprocess.Co
 
 
 def test_the_wheel_installs_and_flies_from_another_folder(tmp_path):
+    # Built from a copy of the sources: setuptools reuses a build/ folder in the tree it builds,
+    # and a module deleted since an earlier build would still be packed from there.
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", "out", "logs", ".pytest_cache"))
     wheels = tmp_path / "wheels"
-    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(ROOT)], cwd=tmp_path)
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(source)], cwd=tmp_path)
     (wheel,) = wheels.glob("flightctl-*.whl")
 
     env_dir = tmp_path / "env"
@@ -58,3 +65,8 @@ def test_the_wheel_installs_and_flies_from_another_folder(tmp_path):
 
     helped = _run([str(env_dir / "bin" / "sim_bridge"), "--help"], cwd=elsewhere)
     assert "--port" in helped.stdout
+    with zipfile.ZipFile(wheel) as packed:  # what is shipped is the tree's modules, no more
+        modules = {n for n in packed.namelist() if n.endswith(".py")}
+    expected = {str(p.relative_to(ROOT)) for top in ("flightctl", "sim_bridge") for p in (ROOT / top).rglob("*.py")}
+    expected |= {"flightctl/defaults/__init__.py"}
+    assert modules == expected
