@@ -84,3 +84,14 @@ def test_the_cycle_finder_finds_a_cycle():
     graph.add_import(importer="a.y", imported="a.x")
     graph.add_import(importer="a.z", imported="a.x")
     assert _cycles(graph) == [["a.x", "a.y"]]
+
+
+def test_the_daemon_process_loads_no_simulator_code():
+    """What `flightctl serve` imports at run time (the contracts see static imports only)."""
+    probe = ("import sys, flightctl.cli, flightctl.service.daemon, flightctl.controllers.pipeline; "
+             "from flightctl.controllers.pipeline import build_pipeline; from flightctl.params import load_setup; "
+             "s = load_setup(); build_pipeline('lqr', s.airframe, s.params); "
+             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sim_bridge'))")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[]"
