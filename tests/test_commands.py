@@ -5,7 +5,7 @@ bit. Driven as tests/test_service.py drives the service: the real daemon and the
 in lockstep over real sockets, the bundled pymavlink client on each link.
 
 The expected values are PX4's (custom_mode = main << 16 | sub << 24, system_status 3 standby /
-4 active, ACKs from 1/1; see the README's "Flying it from a ground station") and MAVLink's
+4 active, ACKs from 1/1; see docs/mavlink.md, "HEARTBEAT" and "Commands") and MAVLink's
 (mavlink.io: SET_MESSAGE_INTERVAL -1 off, 0 default, and only on the link it came on).
 """
 

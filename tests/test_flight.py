@@ -2,8 +2,8 @@
 
 Bounds come from measured runs (deterministic lockstep, so they do not flake) with a
 margin of roughly 25 % above the worse of the two motor time constants (0.005 s and
-0.072 s), so a real regression fails while a harmless change of rounding does not. The
-README's table lists the measured values.
+0.072 s), so a real regression fails while a harmless change of rounding does not.
+docs/results.md ("Accuracy") lists the measured values.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def test_seed_position_gains_settle_slowly_as_the_linear_analysis_says():
     """pd keeps seed 001's position gains: with the default attitude loop (484, 40) the x
     cascade s^4 + 40 s^3 + 484 s^2 + 484*16.4 s + 484*17 has a slow real pole at -1.10 rad/s,
     so a 1 m step takes ~3.7 s to settle within 2 % (no overshoot).
-    Pinned so the README's statement stays true."""
+    Pinned so docs/controllers.md ("pd") stays true."""
     slow_pole = min(abs(np.roots(cascaded_pd_xy_polynomial(17.0, 16.4, 484.0, 40.0))))
     assert slow_pole == pytest.approx(1.10, abs=0.01)
     result = fly("pd", "step", setup=setup_for(0.005))
@@ -215,7 +215,7 @@ def test_lqr_recovers_hover_from_large_roll_on_the_default_plant(roll_deg):
 def test_lqr_large_roll_limit_with_slow_motors():
     """With 0.072 s motors LQR still recovers from 60 deg but not from 120 deg (it loses
     the vehicle): with the rotors saturated the lag compensation is powerless and the
-    attitude loop limit-cycles. README states both limits."""
+    attitude loop limit-cycles. docs/results.md ("Large angles") states both limits."""
     ok = fly("lqr", "hover", setup=setup_for(0.072),
              initial_attitude_q=quat_from_euler(math.radians(60.0), 0.0, 0.0), duration_s=6.0)
     assert ok.exit_status.name == "COMPLETE" and ok.position_error_m[-1] < 0.01

@@ -309,7 +309,7 @@ def test_free_run_then_lockstep_one_step_per_actuator_message(start_sim):
     lock_wall_s = time.perf_counter() - lock_wall0
     assert _diffs(ap.sensors) == {STEP_US}  # one sensor step per message, exactly 2000 us each, no gap
     assert [o.time_usec for o in ap.odometry] == [s.time_usec for s in ap.sensors]
-    if not os.environ.get("NUMBA_DISABLE_JIT"):  # (interpreted, the frames take ~1 ms a step: README)
+    if not os.environ.get("NUMBA_DISABLE_JIT"):  # (interpreted, the frames take ~1 ms a step: docs/architecture.md)
         assert lock_wall_s < 1.0  # 1 s of sim time: lockstep runs faster than the wall clock
 
     ap.controls = None  # stop answering: the simulator sends the next step, then waits
