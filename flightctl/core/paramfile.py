@@ -5,6 +5,11 @@ half-configured. A problem raises :class:`ParamError` naming the file, the dotte
 the rule that was broken, e.g.::
 
     params/crazyflie.yaml: inertia_kg_m2.xx: must be > 0 (got -1.43e-05)
+
+A file may be an *overlay*: a top-level ``base: FILE`` (a path relative to the overlay's own
+folder) names the file it changes, and the overlay holds only the keys it changes
+(:func:`load_layered_mapping`). The parameters themselves are declared in
+:mod:`flightctl.core.paramspec`.
 """
 
 from __future__ import annotations
@@ -88,6 +93,66 @@ def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
     return data
 
 
+#: The top-level key of an overlay file naming the file it changes.
+BASE_KEY = "base"
+
+
+def load_layered_mapping(path: str | Path) -> tuple[dict[str, Any], dict[str, str]]:
+    """Read a parameter file, resolving ``base:`` (see the module docstring): ``(data,
+    origins)``, the merged mapping without ``base`` and, for an overlay, the file each dotted
+    key's value came from (empty for a file without ``base:``; a key not in it is the file's).
+
+    Merging: a mapping in the overlay merges key by key into the base's; any other value (a
+    number, a vector, a name) replaces the base's whole. Every key of an overlay must exist in
+    its base, so a misspelt key is an error, not a new key. A base may itself be an overlay."""
+    return _layered(Path(path), ())
+
+
+def _layered(path: Path, chain: tuple[str, ...]) -> tuple[dict[str, Any], dict[str, str]]:
+    source = str(path)
+    data = load_yaml_mapping(path)
+    if BASE_KEY not in data:
+        return data, {}
+    base_name = data.pop(BASE_KEY)
+    if not isinstance(base_name, str) or not base_name.strip():
+        raise ParamError(source, BASE_KEY, f"must be the name of the file this one changes (got {base_name!r})")
+    base_path = path.parent / base_name
+    here = str(path.resolve())
+    if str(base_path.resolve()) in (*chain, here):
+        raise ParamError(source, BASE_KEY, f"{base_path} is based on this file again (a cycle)")
+    base, base_origins = _layered(base_path, (*chain, here))
+    origins = {key: base_origins.get(key, str(base_path)) for key in _dotted_keys(base)}
+    _merge(base, data, source, str(base_path), "", origins)
+    return base, origins
+
+
+def _dotted_keys(node: Mapping[str, Any], prefix: str = "") -> Iterable[str]:
+    for key, value in node.items():
+        dotted = f"{prefix}{key}"
+        yield dotted
+        if isinstance(value, dict):
+            yield from _dotted_keys(value, dotted + ".")
+
+
+def _merge(base: dict[str, Any], overlay: Mapping[str, Any], source: str, base_source: str, prefix: str,
+           origins: dict[str, str]) -> None:
+    for key, value in overlay.items():
+        dotted = f"{prefix}{key}"
+        if key not in base:
+            known = ", ".join(sorted(map(str, base)))
+            raise ParamError(source, dotted, f"not a key of the base file {base_source} (an overlay only changes "
+                                             f"keys of its base; known here: {known})")
+        if isinstance(value, dict) and isinstance(base[key], dict):
+            _merge(base[key], value, source, base_source, dotted + ".", origins)
+        else:
+            base[key] = _deep_copy(value)
+            for inner in [k for k in origins if k == dotted or k.startswith(dotted + ".")]:
+                del origins[inner]
+            origins[dotted] = source
+            if isinstance(value, dict):
+                origins.update({f"{dotted}.{k}": source for k in _dotted_keys(value)})
+
+
 def apply_overrides(data: dict[str, Any], overrides: Iterable[str], source: str) -> dict[str, Any]:
     """Apply ``key=value`` overrides (dotted keys, YAML-parsed values) to a copy of ``data``.
 
@@ -128,17 +193,31 @@ def _deep_copy(value: Any) -> Any:
 class Section:
     """A mapping being validated. Each accessor consumes a key; :meth:`finish` rejects leftovers."""
 
-    def __init__(self, source: str, data: Mapping[str, Any], prefix: str = "") -> None:
+    def __init__(self, source: str, data: Mapping[str, Any], prefix: str = "",
+                 origins: Mapping[str, str] | None = None) -> None:
         self.source = source
         self.prefix = prefix
         self._data = data
         self._used: set[str] = set()
+        #: dotted key -> the file its value came from (an overlay and its base,
+        #: :func:`load_layered_mapping`); keys not in it are ``source``'s
+        self.origins = origins or {}
 
     def _key(self, key: str) -> str:
         return f"{self.prefix}{key}"
 
+    def origin(self, dotted: str) -> str:
+        """The file the value at ``dotted`` (``pd.position_kp[1]``) came from."""
+        parts = dotted.partition("[")[0].split(".")
+        for n in range(len(parts), 0, -1):
+            found = self.origins.get(".".join(parts[:n]))
+            if found is not None:
+                return found
+        return self.source
+
     def error(self, key: str, rule: str) -> ParamError:
-        return ParamError(self.source, self._key(key), rule)
+        dotted = self._key(key)
+        return ParamError(self.origin(dotted), dotted, rule)
 
     def has(self, key: str) -> bool:
         return key in self._data
@@ -214,7 +293,7 @@ class Section:
         value = self.raw(key)
         if not isinstance(value, dict):
             raise self.error(key, f"must be a mapping (got {type(value).__name__})")
-        return Section(self.source, value, f"{self._key(key)}.")
+        return Section(self.source, value, f"{self._key(key)}.", self.origins)
 
     def finish(self) -> None:
         unknown = sorted((set(self._data) - self._used), key=str)
