@@ -34,7 +34,7 @@ def param_name(msg) -> str:
 
 def param_value(msg) -> float | int:
     """PARAM_VALUE's value: INT32 decoded bytewise, as PX4 sends it."""
-    from flightctl.service.parameters import decode_value
+    from flightctl.mavlink.param_values import decode_value
 
     return decode_value(msg.param_type, msg.param_value)
 

@@ -18,7 +18,8 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 from flightctl.service.param_yaml import saved_text  # noqa: E402
-from flightctl.service.parameters import PARAMETERS, decode_value  # noqa: E402
+from flightctl.mavlink.param_values import decode_value  # noqa: E402
+from flightctl.service.parameters import PARAMETERS  # noqa: E402
 
 #: The daemon's ids (flightctl.service.daemon): PX4's autopilot 1/1.
 TARGET_SYSTEM, TARGET_COMPONENT = 1, 1

@@ -24,9 +24,9 @@ executor (off the tick) and the finished pipeline is swapped in by a done-callba
 in the loop thread, again between ticks; a generation counter drops a build that a newer one
 has overtaken. The PD attitude fallback (attitude setpoints) is rebuilt alongside.
 
-Encoding: INT32 values travel bytewise in the float's 4 bytes (PX4's
-MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; MAVProxy decodes it that way for autopilot
-PX4, as does MAVSDK). A PARAM_SET whose ``param_type`` is not the parameter's type is
+Encoding (:mod:`flightctl.mavlink.param_values`): INT32 values travel bytewise in the
+float's 4 bytes (PX4's MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; MAVProxy decodes it
+that way for autopilot PX4, as does MAVSDK). A PARAM_SET whose ``param_type`` is not the parameter's type is
 refused. Refusals (range, type, read-only while armed) echo the unchanged value and send a
 STATUSTEXT saying why. An unknown name (set or read) gets a STATUSTEXT and no PARAM_VALUE,
 as PX4 does: an echo under a name that does not exist would make a ground station list it.
@@ -42,15 +42,21 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from flightctl.controllers.registry import REGISTRY, by_ctrl_sel
+from flightctl.mavlink.param_values import (  # noqa: F401 - the protocol's encoding, re-exported for the service
+    INT32_MAX,
+    INT32_MIN,
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
+    TYPE_CODES,
+    decode_value,
+    encode_value,
+)
 from flightctl.params import FlightParams, Rates
 from flightctl.service.commander import SEVERITY_INFO, SEVERITY_WARNING, ServiceParams
 
 if TYPE_CHECKING:
     from flightctl.params import Setup
 
-MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32 = 6, 9
-TYPE_CODES = {"INT32": MAV_PARAM_TYPE_INT32, "REAL32": MAV_PARAM_TYPE_REAL32}
-INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 #: CTRL_SEL's values, in order, from the controller table (each row's ``ctrl_sel``).
 CONTROLLER_CHOICES = tuple(by_ctrl_sel()[i] for i in sorted(by_ctrl_sel()))
 if CONTROLLER_CHOICES != tuple(by_ctrl_sel()[i] for i in range(len(CONTROLLER_CHOICES))):
@@ -156,20 +162,6 @@ _BY_NAME = {spec.name16: i for i, spec in enumerate(PARAMETERS)}
 def _split(yaml_key: str) -> tuple[str, int]:
     base, _, rest = yaml_key.partition("[")
     return base, int(rest[:-1])
-
-
-def encode_value(spec: ParamSpec, value: float | int) -> float:
-    """The PARAM_VALUE/PARAM_SET float: REAL32 as is, INT32 bytewise (PX4)."""
-    if spec.type == "INT32":
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-def decode_value(param_type: int, raw: float) -> float | int:
-    """A PARAM_SET's value as its declared ``param_type`` says (INT32 bytewise)."""
-    if param_type == MAV_PARAM_TYPE_INT32:
-        return struct.unpack("<i", struct.pack("<f", raw))[0]
-    return raw
 
 
 def _float32(value: float) -> float:
