@@ -364,12 +364,22 @@ def _set(d, link, name: str, value) -> float | int:
     return param_value(link.sent[-1])
 
 
-def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup):
-    """mpc at a 25 Hz position rate, then RATE_ATT_HZ 125: the MPC's own 50 Hz no longer
-    divides the tick, its design fails in the executor, and the set is refused. Nothing of it
-    may have taken effect (the loop grid and setup were once switched before the build), and
-    a service parameter set while the build ran stays in force and in the store."""
+def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup, monkeypatch):
+    """mpc at a 25 Hz position rate, then RATE_ATT_HZ 250 whose design fails in the executor
+    (made to fail here: a rate the MPC's 50 Hz does not divide is now refused at once, by the
+    rule the file loader runs too), so the set is refused. Nothing of it may have taken
+    effect (the loop grid and setup were once switched before the build), and a service
+    parameter set while the build ran stays in force and in the store."""
     import asyncio
+
+    import flightctl.controllers.pipeline as pipeline_module
+
+    build = pipeline_module.build_pipeline
+
+    def failing_at_250(controller, airframe, params, *args, **kwargs):
+        if controller == "mpc" and params.rates.attitude_hz == 250:
+            raise ValueError("the design failed")
+        return build(controller, airframe, params, *args, **kwargs)
 
     async def run():
         d, link = _in_process_daemon(setup, "mpc")
@@ -377,7 +387,8 @@ def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup)
         await d.parameters.pending
         await asyncio.sleep(0)
         old_pipeline = d.pipeline
-        assert _set(d, link, "RATE_ATT_HZ", 125) == 125  # echoed at once; the design runs off the tick
+        monkeypatch.setattr(pipeline_module, "build_pipeline", failing_at_250)
+        assert _set(d, link, "RATE_ATT_HZ", 250) == 250  # echoed at once; the design runs off the tick
         assert _set(d, link, "COM_OF_LOSS_T", 2.5) == 2.5  # meanwhile
         await asyncio.wait([d.parameters.pending])
         await asyncio.sleep(0)

@@ -230,7 +230,10 @@ GAINS_CASES = [
     ("string-for-tilt", set_("tilt_max_deg", "steep"), "tilt_max_deg", ["must be a number"]),
     ("nan-tilt", set_("tilt_max_deg", math.nan), "tilt_max_deg", ["must be finite"]),
     ("inf-integral-limit", set_("integral.limit_m_s2", math.inf), "integral.limit_m_s2", ["must be finite"]),
-    ("tilt-90", set_("tilt_max_deg", 90.0), "tilt_max_deg", ["must be < 90"]),
+    # one range for the file and TILT_MAX_DEG: [5, 80] deg (flightctl.params.TILT_MAX_RANGE_DEG)
+    ("tilt-90", set_("tilt_max_deg", 90.0), "tilt_max_deg", ["must be <= 80 (got 90)"]),
+    ("tilt-80.5", set_("tilt_max_deg", 80.5), "tilt_max_deg", ["must be <= 80"]),
+    ("tilt-4", set_("tilt_max_deg", 4.0), "tilt_max_deg", ["must be >= 5 (got 4)"]),
     ("number-for-section", set_("pd", 1.0), "pd", ["must be a mapping"]),
     ("string-for-bool", set_("lqr.discrete", "maybe"), "lqr.discrete", ["must be true or false"]),
     ("q-negative", set_item("lqr.q_diag", 3, -1.0), "lqr.q_diag", ["Q must be positive semi-definite"]),

@@ -106,6 +106,7 @@ import numpy as np
 
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
+from flightctl.core.paramspec import REAL, Param, Rule, SectionSpec, above
 
 #: Floor on cos(roll) in the yaw inversion (roll within ~84 deg of level stays exact).
 MIN_COS_ROLL = 0.1
@@ -228,7 +229,7 @@ DEFAULT_YAW = PolePair(10.0, 1.0)
 
 @dataclass(frozen=True)
 class FeedbackLinearizationSettings:
-    """The ``feedback_linearization:`` section of the gains file, validated by flightctl.params."""
+    """The ``feedback_linearization:`` section of the gains file (:data:`FEEDBACK_LINEARIZATION_SECTION`)."""
 
     outer: PolePair  # position pair, the slower one
     inner: PolePair  # thrust-vector pair
@@ -240,6 +241,52 @@ class FeedbackLinearizationSettings:
     @property
     def gains(self) -> FeedbackLinearizationGains:
         return FeedbackLinearizationGains.from_pole_pairs(self.outer, self.inner, self.yaw)
+
+
+def hurwitz_pair(pair) -> str | None:
+    """Natural frequency > 0 and damping > 0: exactly the pole pairs in the open left half-plane."""
+    w, zeta = pair
+    if not w > 0.0:
+        return f"natural frequency must be > 0 rad/s (got {w:g})"
+    if not zeta > 0.0:
+        return f"damping must be > 0, or the poles are not Hurwitz and the error does not converge (got {zeta:g})"
+    return None
+
+
+def _outer_slower(values, names) -> str | None:
+    (w_outer, _), (w_inner, _) = values
+    if not w_outer < w_inner:
+        return f"the outer (position) pair must be slower than the inner one ({w_outer:g} >= {w_inner:g} rad/s)"
+    return None
+
+
+def _pole_pair(key: str, field: str, what: str) -> Param:
+    return Param(key, REAL, "rad/s, 1", f"{what}: [natural frequency, damping]", length=2,
+                 entries=("natural frequency", "damping"), rule=hurwitz_pair, field=field,
+                 to_settings=lambda v: PolePair(*v), from_settings=lambda p: (p.natural_frequency_rad_s, p.damping))
+
+
+#: The ``feedback_linearization:`` section of the gains file (the registry's row): the error
+#: polynomial's pole pairs, the velocity cap and the thrust guards (the controller checks the
+#: cap against the airframe's rotors).
+FEEDBACK_LINEARIZATION_SECTION = SectionSpec(
+    "feedback_linearization",
+    "Seed 002's exact feedback linearisation with a dynamic extension on thrust: the position error follows "
+    "(s^2 + 2 z_o w_o s + w_o^2)(s^2 + 2 z_i w_i s + w_i^2) for each of x, y, z.",
+    params=(
+        _pole_pair("position_inner_pole_pair", "inner", "Thrust-vector (inner) pole pair"),
+        _pole_pair("position_outer_pole_pair", "outer", "Position (outer) pole pair, slower than the inner one"),
+        _pole_pair("yaw_pole_pair", "yaw", "Yaw pole pair"),
+        Param("max_speed_m_s", REAL, "m/s", "Soft cap on the position error's velocity correction", above(0.0)),
+        Param("min_thrust_weight_fraction", REAL, "", "Thrust floor, a fraction of the weight (the zero-thrust "
+              "singularity guard)", above(0.0, 1.0, max_open=True)),
+        Param("max_thrust_rotor_fraction", REAL, "", "Thrust cap, a fraction of the four rotors' maximum",
+              above(0.0, 1.0)),
+    ),
+    rules=(Rule(("feedback_linearization.position_outer_pole_pair", "feedback_linearization.position_inner_pole_pair"),
+                _outer_slower, "the outer (position) pair's natural frequency is below the inner one's"),),
+    targets={"feedback_linearization": FeedbackLinearizationSettings},
+)
 
 
 class FeedbackLinearization:

@@ -74,6 +74,7 @@ from flightctl.controllers.base import desired_axes, jerk_body_rates, limit_tilt
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from flightctl.core.rotation import Quat, Vec3, quat_to_matrix
+from flightctl.core.paramspec import REAL, RPY, XYZ, Param, SectionSpec, axes, closed
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,20 @@ class GeometricGains:
     kv: Vec3
     kR: Vec3
     kOmega: Vec3
+
+
+#: The ``se3:`` section of the gains file (the registry's ``se3`` row).
+SE3_SECTION = SectionSpec(
+    "se3", "Geometric tracking control on SE(3) (Lee, Leok and McClamroch, CDC 2010). Position gains are "
+           "multiplied by the mass, attitude gains by the inertia.",
+    params=(
+        Param("kx", REAL, "1/s^2", "Position gain", closed(0.0, 200.0), 3, XYZ, mavlink=axes("SE3_KX", "X Y Z")),
+        Param("kv", REAL, "1/s", "Velocity gain", closed(0.0, 100.0), 3, XYZ, mavlink=axes("SE3_KV", "X Y Z")),
+        Param("kR", REAL, "1/s^2", "Attitude gain", closed(0.0, 5000.0), 3, RPY, mavlink=axes("SE3_KR", "R P Y")),
+        Param("kOmega", REAL, "1/s", "Body-rate gain", closed(0.0, 500.0), 3, RPY, mavlink=axes("SE3_KW", "R P Y")),
+    ),
+    targets={"se3": GeometricGains},
+)
 
 
 #: The gains to ship (for the YAML; the constructor takes them explicitly): the cascaded

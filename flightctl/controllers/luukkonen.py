@@ -44,6 +44,7 @@ from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_ne
 from flightctl.core.airframe import Airframe
 from flightctl.core.jit import kernel
 from flightctl.core.rotation import Vec3
+from flightctl.core.paramspec import REAL, RPY, XYZ, Param, SectionSpec, axes, closed
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,25 @@ class LuukkonenGains:
     position_kdd: Vec3
     attitude_kp: Vec3  # roll, pitch, yaw (1/s^2)
     attitude_kd: Vec3  # (1/s)
+
+
+#: The ``luukkonen_pd:`` section of the gains file (the registry's ``luukkonen-pd`` row).
+LUUKKONEN_SECTION = SectionSpec(
+    "luukkonen_pd", "Seed 000's PD on Euler angles with tilt-compensated thrust (Luukkonen 2011, sections 4 and 5).",
+    params=(
+        Param("position_kp", REAL, "1/s^2", "Position P gain", closed(0.0, 100.0), 3, XYZ,
+              mavlink=axes("LK_POS_KP", "X Y Z")),
+        Param("position_kd", REAL, "1/s", "Position D gain", closed(0.0, 50.0), 3, XYZ,
+              mavlink=axes("LK_POS_KD", "X Y Z")),
+        Param("position_kdd", REAL, "", "Acceleration feed-forward weight (the seed's K_DD)", closed(0.0, 2.0), 3, XYZ,
+              mavlink=axes("LK_POS_KDD", "X Y Z")),
+        Param("attitude_kp", REAL, "1/s^2", "Euler-angle P gain", closed(0.0, 5000.0), 3, RPY,
+              mavlink=axes("LK_ATT_KP", "R P Y")),
+        Param("attitude_kd", REAL, "1/s", "Euler-angle D gain", closed(0.0, 500.0), 3, RPY,
+              mavlink=axes("LK_ATT_KD", "R P Y")),
+    ),
+    targets={"luukkonen": LuukkonenGains},
+)
 
 
 class LuukkonenPD:

@@ -120,6 +120,9 @@ from flightctl.trajectories import Trajectory
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from flightctl.core.rotation import wrap_pi
+from flightctl.core.paramspec import (
+    BOOL, INT, REAL, STATES, Param, SectionSpec, above, at_least, divides, positive_definite, positive_semidefinite,
+)
 
 #: A reference further than this from the schedule's nominal position is not the trajectory
 #: the schedule was built for: the reference is then held (as for a setpoint).
@@ -155,6 +158,36 @@ class MPCSettings:
     eps_abs: float  # OSQP tolerances
     eps_rel: float
     unconstrained_shortcut: bool = True  # the bound-free optimum by Riccati first, OSQP only if it breaks a bound
+
+
+#: The ``mpc:`` section of the gains file (the registry's ``mpc`` row).
+MPC_SECTION = SectionSpec(
+    "mpc", "Linear time-varying MPC: a QP over the horizon, solved by OSQP at rate_hz; outside its envelope "
+           "(and for a late or failed solve) the hover LQR of the lqr: weights flies.",
+    params=(
+        Param("rate_hz", REAL, "Hz", "Re-solve rate; the model step is 1 / rate_hz", above(0.0)),
+        Param("horizon_steps", INT, "", "Horizon N, in model steps", at_least(1)),
+        Param("state_weights", REAL, "", "State weights Q (diagonal), in seed 000's state order", length=12,
+              entries=STATES, rule=positive_semidefinite),
+        Param("rotor_thrust_weight", REAL, "1/N^2", "Input weight R per rotor thrust", rule=positive_definite),
+        Param("model_motor_lag", BOOL, "", "Model the rotor thrusts as first-order lagged states"),
+        Param("envelope_position_m", REAL, "m", "Position error beyond which the hover LQR flies (the linear "
+              "model's reach); back to the MPC within half of it", above(0.0)),
+        Param("envelope_tilt_deg", REAL, "deg", "Tilt beyond which the hover LQR flies; back within half",
+              above(0.0, 90.0, max_open=True), field="envelope_tilt_rad", to_settings=math.radians,
+              from_settings=math.degrees),
+        Param("solve_time_budget_s", REAL, "s", "CPU time beyond which a replan is late: the hover LQR flies "
+              "until the next one", above(0.0)),
+        Param("max_iterations", INT, "", "OSQP's iteration limit (max_iter)", at_least(1)),
+        Param("rho", REAL, "", "OSQP's initial ADMM step (it adapts from there)", above(0.0)),
+        Param("eps_abs", REAL, "", "OSQP's absolute tolerance", above(0.0)),
+        Param("eps_rel", REAL, "", "OSQP's relative tolerance", at_least(0.0)),
+        Param("unconstrained_shortcut", BOOL, "", "Try the bound-free optimum (Riccati, exact) first; OSQP "
+              "solves only the replans where it breaks a rotor bound"),
+    ),
+    rules=(divides("mpc.rate_hz", "rates_hz.attitude"),),
+    targets={"mpc": MPCSettings},
+)
 
 
 @dataclass

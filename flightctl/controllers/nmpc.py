@@ -69,6 +69,9 @@ from flightctl.trajectories import Trajectory
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from flightctl.core.rotation import matrix_to_quat, quat_from_euler
+from flightctl.core.paramspec import (
+    CHOICE, INT, REAL, Param, SectionSpec, above, at_least, divides, positive_definite, positive_semidefinite,
+)
 
 #: The solvers the ``solver`` setting may name (CasADi nlpsol plugins).
 SOLVERS = ("fatrop", "ipopt")
@@ -108,6 +111,34 @@ class NMPCSettings:
     envelope_tilt_rad: float
     tolerance: float  # the solver's convergence tolerance
     solve_time_budget_s: float  # a solve using more thread CPU time than this is late: LQR until the next
+
+
+#: The ``nmpc:`` section of the gains file (the registry's ``nmpc`` row).
+NMPC_SECTION = SectionSpec(
+    "nmpc", "Nonlinear MPC by direct multiple shooting on the quaternion model (CasADi, the nmpc extra); "
+            "outside its envelope, and for a late or failed solve, the hover LQR flies.",
+    params=(
+        Param("rate_hz", REAL, "Hz", "Solve rate; the shooting interval is 1 / rate_hz", above(0.0)),
+        Param("horizon_steps", INT, "", "Horizon N, in shooting intervals", at_least(1)),
+        Param("rk4_substeps", INT, "", "RK4 steps of the rigid body per shooting interval", at_least(1)),
+        Param("state_weights", REAL, "", "State weights Q (diagonal): position, attitude (rotation vector), "
+              "velocity, body rate", length=12,
+              entries=("x", "y", "z", "rx", "ry", "rz", "vx", "vy", "vz", "p", "q", "r"), rule=positive_semidefinite),
+        Param("rotor_thrust_weight", REAL, "1/N^2", "Input weight R per rotor thrust", rule=positive_definite),
+        Param("solver", CHOICE, "", "CasADi nlpsol plugin", choices=SOLVERS),
+        Param("max_iterations", INT, "", "The solver's iteration limit", at_least(1)),
+        Param("envelope_position_m", REAL, "m", "Position error beyond which the hover LQR flies; back within "
+              "half of it", above(0.0)),
+        Param("envelope_tilt_deg", REAL, "deg", "Tilt beyond which the hover LQR flies; back within half",
+              above(0.0, 90.0, max_open=True), field="envelope_tilt_rad", to_settings=math.radians,
+              from_settings=math.degrees),
+        Param("tolerance", REAL, "", "The solver's convergence tolerance", above(0.0)),
+        Param("solve_time_budget_s", REAL, "s", "Thread CPU time beyond which a solve is late: the hover LQR "
+              "flies until the next", above(0.0)),
+    ),
+    rules=(divides("nmpc.rate_hz", "rates_hz.attitude"),),
+    targets={"nmpc": NMPCSettings},
+)
 
 
 @dataclass

@@ -35,6 +35,7 @@ from flightctl.controllers.base import (
 from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from flightctl.core.rotation import IDENTITY_Q, Vec3
+from flightctl.core.paramspec import REAL, RPY, XYZ, Param, SectionSpec, axes, closed
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,24 @@ class AttitudeGains:
 
     kp: Vec3
     kd: Vec3
+
+
+#: The ``pd:`` section of the gains file (the registry's ``pd`` row): both settings classes.
+PD_SECTION = SectionSpec(
+    "pd", "Cascaded PD (seed 001's structure): a position loop at rates_hz.position commanding the "
+          "attitude loop at rates_hz.attitude. Gains per axis.",
+    params=(
+        Param("position_kp", REAL, "1/s^2", "Position loop P gain: acceleration per metre of error",
+              closed(0.0, 100.0), 3, XYZ, field="pd_position.kp", mavlink=axes("PD_POS_KP", "X Y Z")),
+        Param("position_kd", REAL, "1/s", "Position loop D gain: acceleration per m/s of velocity error",
+              closed(0.0, 50.0), 3, XYZ, field="pd_position.kd", mavlink=axes("PD_POS_KD", "X Y Z")),
+        Param("attitude_kp", REAL, "1/s^2", "Attitude loop P gain: angular acceleration per radian of error",
+              closed(0.0, 5000.0), 3, RPY, field="pd_attitude.kp", mavlink=axes("PD_ATT_KP", "R P Y")),
+        Param("attitude_kd", REAL, "1/s", "Attitude loop D gain: angular acceleration per rad/s of rate error",
+              closed(0.0, 500.0), 3, RPY, field="pd_attitude.kd", mavlink=axes("PD_ATT_KD", "R P Y")),
+    ),
+    targets={"pd_position": PositionGains, "pd_attitude": AttitudeGains},
+)
 
 
 class AttitudePD:

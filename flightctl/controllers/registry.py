@@ -2,9 +2,12 @@
 
 Everything that names a controller derives from :data:`REGISTRY`: the command line's
 ``--controller`` choices, the values of the ``CTRL_SEL`` parameter, which controllers the
-MAVLink service builds off the tick or flies in lockstep only, and :func:`make_controller`.
-Adding a controller is one module (its class and its settings) and one :func:`register` call
-(:doc:`docs/architecture.md <architecture>` walks through it).
+MAVLink service builds off the tick or flies in lockstep only, :func:`make_controller`, and
+the gains file's controller sections: each row points to its section's declaration (a
+:class:`~flightctl.core.paramspec.SectionSpec` next to the settings class in the controller's
+module), and :mod:`flightctl.params` reads the file by walking :func:`sections`.
+Adding a controller is one module (its class, its settings and their section) and one
+:func:`register` call (:doc:`docs/architecture.md <architecture>` walks through it).
 
 A row's ``build(airframe, params, trajectory)`` gets the airframe *model* (what the
 controller believes), the flight parameters (the gains file, validated) and the trajectory
@@ -19,16 +22,18 @@ from dataclasses import dataclass
 from typing import Any
 
 from flightctl.controllers.base import Controller
-from flightctl.controllers.feedback_linearization import FeedbackLinearization
-from flightctl.controllers.geometric import GeometricSE3
+from flightctl.controllers.feedback_linearization import FEEDBACK_LINEARIZATION_SECTION, FeedbackLinearization
+from flightctl.controllers.geometric import SE3_SECTION, GeometricSE3
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR
-from flightctl.controllers.luukkonen import LuukkonenPD
-from flightctl.controllers.mpc import MPC
-from flightctl.controllers.nmpc import NMPC
-from flightctl.controllers.pd import CascadedPD
+from flightctl.controllers.lqr_weights import LQR_SECTION
+from flightctl.controllers.luukkonen import LUUKKONEN_SECTION, LuukkonenPD
+from flightctl.controllers.mpc import MPC, MPC_SECTION
+from flightctl.controllers.nmpc import NMPC, NMPC_SECTION
+from flightctl.controllers.pd import PD_SECTION, CascadedPD
 from flightctl.controllers.tvlqr import TVLQR
 from flightctl.core.airframe import Airframe
+from flightctl.core.paramspec import SectionSpec
 
 #: ``build(airframe, params, trajectory) -> Controller``; ``params`` is a
 #: :class:`flightctl.params.FlightParams` (not imported here: the parameters module reads
@@ -42,7 +47,9 @@ class ControllerSpec:
 
     name: str  #: the command line's and the gains file's name (``--controller lqr``)
     ctrl_sel: int  #: its value of the CTRL_SEL parameter: stable, never reused
-    section: str  #: the gains-file section its own settings live in
+    #: the declaration of the gains-file section its settings live in (rows may share one:
+    #: lqr and tvlqr fly the same ``lqr:`` weights)
+    section: SectionSpec
     build: Builder
     summary: str  #: one line for ``--help`` and the docs
     #: its build solves a design problem (a Riccati equation, a QP's or NLP's set-up:
@@ -68,6 +75,9 @@ def register(spec: ControllerSpec) -> ControllerSpec:
         raise ValueError(f"CTRL_SEL {spec.ctrl_sel} is {taken[spec.ctrl_sel]!r}'s already")
     if spec.ctrl_sel < 0:
         raise ValueError(f"CTRL_SEL must be >= 0, got {spec.ctrl_sel}")
+    clash = [s.name for s in REGISTRY.values() if s.section.name == spec.section.name and s.section != spec.section]
+    if clash:
+        raise ValueError(f"section {spec.section.name!r} is declared differently by {clash[0]!r}")
     REGISTRY[spec.name] = spec
     return spec
 
@@ -80,6 +90,14 @@ def unregister(name: str) -> None:
 def controller_names() -> tuple[str, ...]:
     """Every controller, in table order (the command line's choices)."""
     return tuple(REGISTRY)
+
+
+def sections() -> tuple[SectionSpec, ...]:
+    """The controllers' gains-file sections, each once, in table order."""
+    out: dict[str, SectionSpec] = {}
+    for spec in REGISTRY.values():
+        out.setdefault(spec.section.name, spec.section)
+    return tuple(out.values())
 
 
 def by_ctrl_sel() -> dict[int, str]:
@@ -160,19 +178,22 @@ def _feedback_linearization(airframe: Airframe, params, trajectory) -> Controlle
 
 # Table order is the command line's order; CTRL_SEL values are append-only (a ground
 # station's saved parameters must select the same controller in every release).
-register(ControllerSpec("pd", 0, "pd", _pd, "cascaded PD, position 100 Hz over attitude 500 Hz (seed 001)"))
-register(ControllerSpec("luukkonen-pd", 1, "luukkonen_pd", _luukkonen,
+register(ControllerSpec("pd", 0, PD_SECTION, _pd, "cascaded PD, position 100 Hz over attitude 500 Hz (seed 001)"))
+register(ControllerSpec("luukkonen-pd", 1, LUUKKONEN_SECTION, _luukkonen,
                         "PD on Euler angles with tilt-compensated thrust (seed 000, after Luukkonen 2011)"))
-register(ControllerSpec("lqr", 2, "lqr", _lqr, "LQR on the hover linearisation, continuous (seed 000) or discrete (seed 001)",
+register(ControllerSpec("lqr", 2, LQR_SECTION, _lqr,
+                        "LQR on the hover linearisation, continuous (seed 000) or discrete (seed 001)",
                         designed_off_tick=True, uses_lqr_weights=True))
-register(ControllerSpec("se3", 3, "se3", _se3, "geometric tracking control on SE(3) (Lee, Leok and McClamroch 2010)"))
-register(ControllerSpec("tvlqr", 6, "lqr", _tvlqr, "time-varying LQR along the flat reference (seed 000)",
+register(ControllerSpec("se3", 3, SE3_SECTION, _se3,
+                        "geometric tracking control on SE(3) (Lee, Leok and McClamroch 2010)"))
+register(ControllerSpec("tvlqr", 6, LQR_SECTION, _tvlqr, "time-varying LQR along the flat reference (seed 000)",
                         designed_off_tick=True, uses_lqr_weights=True))
-register(ControllerSpec("mpc", 4, "mpc", _mpc, "linear time-varying MPC, an OSQP solve per step (seed 000)",
+register(ControllerSpec("mpc", 4, MPC_SECTION, _mpc, "linear time-varying MPC, an OSQP solve per step (seed 000)",
                         designed_off_tick=True, uses_lqr_weights=True))
-register(ControllerSpec("nmpc", 7, "nmpc", _nmpc, "nonlinear MPC by multiple shooting (seed 000's MPC; CasADi, Fatrop or IPOPT)",
+register(ControllerSpec("nmpc", 7, NMPC_SECTION, _nmpc,
+                        "nonlinear MPC by multiple shooting (seed 000's MPC; CasADi, Fatrop or IPOPT)",
                         designed_off_tick=True, uses_lqr_weights=True,
                         lockstep_only="nmpc's solves take 8-22 ms, longer than a 2 ms attitude period: "
                                       "it flies in lockstep only"))
-register(ControllerSpec("feedback-linearization", 5, "feedback_linearization", _feedback_linearization,
+register(ControllerSpec("feedback-linearization", 5, FEEDBACK_LINEARIZATION_SECTION, _feedback_linearization,
                         "exact feedback linearisation with a dynamic extension on thrust (seed 002)"))

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flightctl.core.paramfile import PARAMS_DIR, ParamError, Section, apply_overrides, load_yaml_mapping
+from flightctl.core.paramfile import PARAMS_DIR, Section, apply_overrides, load_layered_mapping
+from flightctl.core.paramspec import CHOICE, REAL, Param, Rule, SectionSpec, above, at_least, read_sections
 
 LAYOUTS = ("x", "plus")
 INERTIA_TRIANGLE_TOLERANCE = 1.05  # allow 5 % measurement error in I_a <= I_b + I_c
@@ -114,48 +115,83 @@ def rotor_geometry(layout: str, arm_length_m: float) -> tuple[Rotor, ...]:
     raise ValueError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
 
 
-def airframe_from_mapping(data: dict, source: str) -> Airframe:
-    """Validate an airframe mapping (the schema of ``params/crazyflie.yaml``)."""
-    s = Section(source, data)
-    inertia = s.section("inertia_kg_m2")
-    ixx, iyy, izz = (inertia.number(k, gt=0.0) for k in ("xx", "yy", "zz"))
-    inertia.finish()
-    # Triangle inequality of principal moments: no rigid body violates it by more than
-    # measurement error. (The published Crazyflie values do, by 1 %: 2.89 > 1.43 + 1.43.)
-    for key, a, b, c in (("xx", ixx, iyy, izz), ("yy", iyy, ixx, izz), ("zz", izz, ixx, iyy)):
+def _triangle(key: str) -> Rule:
+    def check(values, names) -> str | None:
+        a, b, c = values
         if a > INERTIA_TRIANGLE_TOLERANCE * (b + c):
-            raise inertia.error(
-                key, f"principal moments must satisfy the triangle inequality ({a:g} > {b:g} + {c:g} beyond 5 %)"
-            )
-    frame = Airframe(
-        mass_kg=s.number("mass_kg", gt=0.0),
-        inertia_kg_m2=(ixx, iyy, izz),
-        arm_length_m=s.number("arm_length_m", gt=0.0),
-        thrust_coefficient_n_s2=s.number("thrust_coefficient_n_s2", gt=0.0),
-        torque_per_thrust_m=s.number("torque_per_thrust_m", gt=0.0),
-        max_rotor_speed_rad_s=s.number("max_rotor_speed_rad_s", gt=0.0),
-        motor_time_constant_s=s.number("motor_time_constant_s", gt=0.0, le=1.0),
-        layout=s.choice("layout", LAYOUTS),
-        gravity_m_s2=s.number("gravity_m_s2", gt=0.0),
-        drag_coefficient_n_s_m=s.number("drag_coefficient_n_s_m", ge=0.0),
+            return f"principal moments must satisfy the triangle inequality ({a:g} > {b:g} + {c:g} beyond 5 %)"
+        return None
+
+    others = [f"inertia_kg_m2.{k}" for k in ("xx", "yy", "zz") if k != key]
+    return Rule((f"inertia_kg_m2.{key}", *others), check,
+                f"`inertia_kg_m2.{key}` <= 1.05 ({' + '.join(f'`{o}`' for o in others)}): no rigid body breaks the "
+                "triangle inequality of its principal moments beyond measurement error")
+
+
+def _can_lift(values, names) -> str | None:
+    max_speed, k_f, mass, gravity = values
+    thrust, weight = 4.0 * k_f * max_speed**2, mass * gravity
+    if thrust <= weight:
+        return f"the rotors cannot lift the vehicle (max total thrust {thrust:.4g} N <= weight {weight:.4g} N)"
+    return None
+
+
+#: The airframe file (the schema of ``params/crazyflie.yaml``): the keys at its top level and
+#: its ``inertia_kg_m2:`` section. The rules: the principal moments' triangle inequality (the
+#: published Crazyflie values break it by 1 %: 2.89 > 1.43 + 1.43, within the 5 % allowed)
+#: and rotors that can lift the weight.
+AIRFRAME_SECTIONS = (
+    SectionSpec("", "The airframe file: mass properties, rotor geometry and motor model (SI units, body frame FLU).",
+                params=(
+                    Param("mass_kg", REAL, "kg", "Mass", above(0.0)),
+                    Param("arm_length_m", REAL, "m", "Centre to rotor axis", above(0.0)),
+                    Param("thrust_coefficient_n_s2", REAL, "N/(rad/s)^2", "k_f: rotor thrust = k_f omega^2",
+                          above(0.0)),
+                    Param("torque_per_thrust_m", REAL, "m", "Yaw reaction torque per newton of rotor thrust",
+                          above(0.0)),
+                    Param("max_rotor_speed_rad_s", REAL, "rad/s", "Rotor speed limit", above(0.0)),
+                    Param("motor_time_constant_s", REAL, "s", "First-order motor lag", above(0.0, 1.0)),
+                    Param("layout", CHOICE, "", "Rotor layout and numbering (flightctl.core.airframe.rotor_geometry)",
+                          choices=LAYOUTS),
+                    Param("gravity_m_s2", REAL, "m/s^2", "Gravitational acceleration", above(0.0)),
+                    Param("drag_coefficient_n_s_m", REAL, "N s/m", "Linear translational drag, N per m/s of "
+                          "air-relative speed", at_least(0.0)),
+                ),
+                rules=(Rule(("max_rotor_speed_rad_s", "thrust_coefficient_n_s2", "mass_kg", "gravity_m_s2"), _can_lift,
+                            "4 `thrust_coefficient_n_s2` `max_rotor_speed_rad_s`^2 > `mass_kg` `gravity_m_s2`: the "
+                            "rotors can lift the vehicle"),)),
+    SectionSpec("inertia_kg_m2", "Principal moments of inertia about the centre of mass.",
+                params=tuple(Param(k, REAL, "kg m^2", f"I{k}", above(0.0)) for k in ("xx", "yy", "zz")),
+                rules=tuple(_triangle(k) for k in ("xx", "yy", "zz"))),
+)
+
+
+def airframe_from_mapping(data: dict, source: str, origins: dict[str, str] | None = None) -> Airframe:
+    """Validate an airframe mapping (:data:`AIRFRAME_SECTIONS`, the schema of ``params/crazyflie.yaml``)."""
+    s = Section(source, data, origins=origins)
+    v = read_sections(AIRFRAME_SECTIONS, s)
+    s.finish()
+    return Airframe(
+        mass_kg=v["mass_kg"],
+        inertia_kg_m2=(v["inertia_kg_m2.xx"], v["inertia_kg_m2.yy"], v["inertia_kg_m2.zz"]),
+        arm_length_m=v["arm_length_m"],
+        thrust_coefficient_n_s2=v["thrust_coefficient_n_s2"],
+        torque_per_thrust_m=v["torque_per_thrust_m"],
+        max_rotor_speed_rad_s=v["max_rotor_speed_rad_s"],
+        motor_time_constant_s=v["motor_time_constant_s"],
+        layout=v["layout"],
+        gravity_m_s2=v["gravity_m_s2"],
+        drag_coefficient_n_s_m=v["drag_coefficient_n_s_m"],
         source=source,
     )
-    s.finish()
-    if 4.0 * frame.max_rotor_thrust_n <= frame.weight_n:
-        raise ParamError(
-            source,
-            "max_rotor_speed_rad_s",
-            f"the rotors cannot lift the vehicle (max total thrust {4 * frame.max_rotor_thrust_n:.4g} N "
-            f"<= weight {frame.weight_n:.4g} N)",
-        )
-    return frame
 
 
 def load_airframe(path: str | Path, overrides: Iterable[str] = ()) -> Airframe:
-    """Load and validate an airframe YAML file, with optional ``key=value`` overrides."""
+    """Load and validate an airframe YAML file (an overlay with its ``base:``), with optional
+    ``key=value`` overrides."""
     source = str(path)
-    data = apply_overrides(load_yaml_mapping(path), overrides, source)
-    return airframe_from_mapping(data, source)
+    data, origins = load_layered_mapping(path)
+    return airframe_from_mapping(apply_overrides(data, overrides, source), source, origins)
 
 
 DEFAULT_AIRFRAME_PATH = PARAMS_DIR / "crazyflie.yaml"

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 from flightctl.core.types import ZERO3, AttitudeTarget, Reference, VehicleState, fast_new
 from flightctl.core.rotation import Vec3, quat_multiply, quat_to_euler
+from flightctl.core.paramspec import INT, REAL, Param, SectionSpec, closed
 
 # MAV_RESULT
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
@@ -107,6 +108,43 @@ class ServiceParams:
     geofence_land_after_s: float = 5.0  # GF_LAND_T: hold this long after a breach, then land; < 0 holds
     geofence_margin_m: float = 0.1  # hold points and clamped setpoints sit this far inside the fence
     disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT: disarm if no takeoff this long after arming; <= 0 off
+
+
+def _service(key: str, type_: str, unit: str, name16: str, low: float, high: float, what: str, **extra) -> Param:
+    return Param(key, type_, unit, what, closed(low, high), mavlink=(name16,), **extra)
+
+
+#: The ``service:`` section of a gains file (optional, and each key in it: ``flightctl serve``
+#: takes the rest from the :class:`ServiceParams` defaults), and these parameters over MAVLink.
+#: The other ServiceParams fields are settings of the code, not parameters.
+SERVICE_SECTION = SectionSpec(
+    "service", "The commander's parameters (flightctl serve only; optional, each key defaulting to ServiceParams'). "
+               "PX4's names and meanings.",
+    params=(
+        _service("takeoff_alt_m", REAL, "m", "MIS_TAKEOFF_ALT", 0.2, 10.0,
+                 "Takeoff altitude used when NAV_TAKEOFF gives NaN (MAVSDK)"),
+        _service("offboard_loss_timeout_s", REAL, "s", "COM_OF_LOSS_T", 0.1, 10.0,
+                 "Offboard setpoint loss timeout before HOLD"),
+        _service("offboard_loss_land_after_s", REAL, "s", "COM_OBL_LAND_T", 0.0, 60.0,
+                 "After offboard loss, hold this long, then LAND"),
+        _service("disarm_after_land_s", REAL, "s", "COM_DISARM_LAND", 0.0, 10.0, "Auto-disarm this long after landing"),
+        _service("geofence_max_hor_dist_m", REAL, "m", "GF_MAX_HOR_DIST", 0.0, 10000.0,
+                 "Geofence radius around home, 0 off"),
+        _service("geofence_max_ver_dist_m", REAL, "m", "GF_MAX_VER_DIST", 0.0, 10000.0,
+                 "Geofence height above home, 0 off"),
+        _service("datalink_loss_timeout_s", INT, "s", "COM_DL_LOSS_T", 5, 300,
+                 "Ground-station heartbeat loss time before NAV_DLL_ACT (PX4: an integer, 5..300)"),
+        _service("datalink_loss_action", INT, "", "NAV_DLL_ACT", 0, 3,
+                 "Ground-station loss action: 0 none, 1 hold, 2 return, 3 land"),
+        _service("geofence_action", INT, "", "GF_ACTION", 0, 5,
+                 "Geofence breach: 0 none, 1 warn, 2 hold then land, 3 return, 5 land (PX4's 4, terminate, is "
+                 "not supported)", unsupported={4: "terminate"}),
+        _service("geofence_land_after_s", REAL, "s", "GF_LAND_T", -1.0, 600.0,
+                 "After a geofence hold, land after this long; negative holds"),
+        _service("disarm_preflight_s", REAL, "s", "COM_DISARM_PRFLT", -1.0, 600.0,
+                 "Disarm if no takeoff this long after arming; <= 0 off"),
+    ),
+)
 
 
 @dataclass

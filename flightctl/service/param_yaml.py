@@ -12,6 +12,7 @@ two more top-level keys that only the daemon reads, both optional in any gains f
 Where each value goes is the parameter table's ``yaml_key``. Keys the table does not cover
 (the physics rate, the lag compensation, integral limits, ...) are not parameters a vehicle
 can be asked for; a saved file takes them from a base gains file and says so on their line.
+The base may be an overlay (a preset): its ``base:`` is resolved and the saved file is whole.
 REAL32 values travel as float32: each is written as the shortest decimal that is the same
 float32, so a value that came from a YAML file (``8.0e-4``) goes back as it was written.
 
@@ -29,8 +30,8 @@ import numpy as np
 import yaml
 
 from flightctl.params import flight_params_from_mapping
-from flightctl.service.parameters import CONTROLLER_CHOICES, PARAMETERS, ParamSpec, check_value
-from flightctl.core.paramfile import ParamError, Section, apply_overrides, load_yaml_mapping, parse_yaml
+from flightctl.service.parameters import CONTROLLER_CHOICES, CONTROLLER_PARAM, PARAMETERS, ParamSpec, check_value
+from flightctl.core.paramfile import ParamError, Section, apply_overrides, load_layered_mapping, parse_yaml
 
 CONTROLLER_KEY, SERVICE_KEY = "controller", "service"
 _SERVICE_SPECS = {spec.yaml_key[len(SERVICE_KEY) + 1:]: spec for spec in PARAMETERS
@@ -44,7 +45,7 @@ def daemon_settings(data: Mapping[str, Any], source: str) -> tuple[str | None, d
     """The optional ``controller:`` and ``service:`` sections of a gains mapping, validated
     by the parameter table's types and ranges: ``(controller or None, ServiceParams fields)``."""
     top = Section(source, data)
-    controller = top.choice(CONTROLLER_KEY, CONTROLLER_CHOICES) if top.has(CONTROLLER_KEY) else None
+    controller = CONTROLLER_PARAM.read(top) if top.has(CONTROLLER_KEY) else None
     fields: dict[str, float | int] = {}
     if top.has(SERVICE_KEY):
         section = top.section(SERVICE_KEY)
@@ -60,10 +61,11 @@ def daemon_settings(data: Mapping[str, Any], source: str) -> tuple[str | None, d
 
 def daemon_settings_from_file(path: str | Path, overrides: Iterable[str] = ()) -> tuple[str | None, dict]:
     """:func:`daemon_settings` of a gains file, with the ``--set`` overrides of its
-    ``controller`` and ``service.*`` keys applied (the others are the gains loader's)."""
+    ``controller`` and ``service.*`` keys applied (the others are the gains loader's). An
+    overlay's sections merge into its base's."""
     source = str(path)
     mine = [o for o in overrides if o.partition("=")[0].strip().split(".")[0] in (CONTROLLER_KEY, SERVICE_KEY)]
-    return daemon_settings(apply_overrides(load_yaml_mapping(path), mine, source), source)
+    return daemon_settings(apply_overrides(load_layered_mapping(path)[0], mine, source), source)
 
 
 # -- writing: a parameter set into a gains mapping, and the mapping as commented YAML ---------------------
@@ -152,7 +154,7 @@ def saved_text(values: Mapping[str, float | int], base_path: str | Path, header:
     parses, the gains loader and :func:`daemon_settings` accept it, and it reads back to
     ``values`` (as float32) exactly."""
     base_source = str(base_path)
-    text = render_yaml(merge_parameters(values, load_yaml_mapping(base_path), base_source), header)
+    text = render_yaml(merge_parameters(values, load_layered_mapping(base_path)[0], base_source), header)
     try:
         data = parse_yaml(text)
     except yaml.YAMLError as exc:  # a bug, not bad input: say so instead of writing the file

@@ -1,15 +1,21 @@
-"""The MAVLink parameter protocol: one table of parameters, a pure store, thin plumbing.
+"""The MAVLink parameter protocol: a table of parameters generated from their declarations, a
+pure store, thin plumbing.
 
-* :data:`PARAMETERS` is the one table: MAVLink name (at most 16 characters, PX4's name where
-  PX4 has one), the key in the params YAML (or ``service.<field>`` for the commander's
-  :class:`ServiceParams`), MAVLink type, unit, declared range, description, and whether it
-  is read-only while armed. A parameter's index is its position in the table, so indices
-  are stable across runs and releases that only append.
+* :data:`PARAMETERS` is the MAVLink table: one :class:`ParamSpec` per MAVLink parameter (a
+  vector's entries each), generated from the declarations (:mod:`flightctl.core.paramspec`)
+  of the gains file's sections (:func:`flightctl.params.gains_sections`), the commander's
+  ``service:`` section (:data:`~flightctl.service.commander.SERVICE_SECTION`) and the daemon's
+  ``controller:`` key (:data:`CONTROLLER_PARAM`): MAVLink name, YAML key, type, unit, range,
+  description and whether it is read-only while armed come from there. A parameter's index
+  is its position, in the order of :data:`MAVLINK_ORDER`, so indices are stable across runs
+  and releases that only append.
 * :class:`ParameterStore` holds the current values (initialised from the Setup and
-  ServiceParams in force) and validates sets (range, type, armed, cross-checks) without
-  touching anything else; :meth:`ParameterStore.flight_params` and
-  :meth:`ParameterStore.service_params` turn the values back into new (frozen) parameter
-  dataclasses with :func:`dataclasses.replace`.
+  ServiceParams in force) and validates sets without touching anything else: type, the
+  declared range (the file loader's decision: :meth:`Param.range_violation`), read-only while
+  armed, the parameter's value rule (Q >= 0, R > 0) and the rules across keys that the file
+  loader runs too (rates that divide, the MPCs' solve rates); :meth:`ParameterStore.flight_params`
+  and :meth:`ParameterStore.service_params` turn the values back into new (frozen) parameter
+  dataclasses.
 * :class:`ParameterService` answers PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by name or
   index) and PARAM_SET for the daemon, and applies accepted changes.
 
@@ -25,9 +31,8 @@ in the loop thread, again between ticks; a generation counter drops a build that
 has overtaken. The PD attitude fallback (attitude setpoints) is rebuilt alongside.
 
 Encoding (:mod:`flightctl.mavlink.param_values`): INT32 values travel bytewise in the
-float's 4 bytes (PX4's MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; MAVProxy decodes it
-that way for autopilot PX4, as does MAVSDK). A PARAM_SET whose ``param_type`` is not the parameter's type is
-refused. Refusals (range, type, read-only while armed) echo the unchanged value and send a
+float's 4 bytes. A PARAM_SET whose ``param_type`` is not the parameter's type is refused.
+Refusals (range, type, read-only while armed, a rule) echo the unchanged value and send a
 STATUSTEXT saying why. An unknown name (set or read) gets a STATUSTEXT and no PARAM_VALUE,
 as PX4 does: an echo under a name that does not exist would make a ground station list it.
 """
@@ -37,11 +42,12 @@ from __future__ import annotations
 import asyncio
 import gc
 import math
-import struct
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 from flightctl.controllers.registry import REGISTRY, by_ctrl_sel
+from flightctl.core.paramspec import CHOICE, INT, Param, SectionSpec, attributes_fed, build, flatten, float32, \
+    rule_violations
 from flightctl.mavlink.param_values import (  # noqa: F401 - the protocol's encoding, re-exported for the service
     INT32_MAX,
     INT32_MIN,
@@ -51,8 +57,8 @@ from flightctl.mavlink.param_values import (  # noqa: F401 - the protocol's enco
     decode_value,
     encode_value,
 )
-from flightctl.params import FlightParams, Rates
-from flightctl.service.commander import SEVERITY_INFO, SEVERITY_WARNING, ServiceParams
+from flightctl.params import FlightParams, gains_sections
+from flightctl.service.commander import SERVICE_SECTION, SEVERITY_INFO, SEVERITY_WARNING, ServiceParams
 
 if TYPE_CHECKING:
     from flightctl.params import Setup
@@ -70,9 +76,34 @@ LQR_USERS = tuple(name for name, spec in REGISTRY.items() if spec.uses_lqr_weigh
 #: stall it (lockstep is fine: the simulator waits for each answer).
 LOCKSTEP_ONLY = {name: spec.lockstep_only for name, spec in REGISTRY.items() if spec.lockstep_only}
 
+#: The daemon's ``controller:`` key: a name in a file, its CTRL_SEL value over MAVLink.
+CONTROLLER_PARAM = Param(
+    "controller", CHOICE, "", "The controller flightctl serve flies; over MAVLink its CTRL_SEL value: "
+    + ", ".join(f"{i} {name}" for i, name in enumerate(CONTROLLER_CHOICES)),
+    choices=CONTROLLER_CHOICES, mavlink=("CTRL_SEL",), read_only_when_armed=True)
+#: The keys of a gains file that only ``flightctl serve`` reads (:mod:`flightctl.service.param_yaml`).
+DAEMON_SECTIONS = (SectionSpec("", "The controller flightctl serve starts with (optional).", (CONTROLLER_PARAM,)),
+                   SERVICE_SECTION)
+
+#: MAVLink indices: a parameter's index is its position in this list (a vector's entries in
+#: order). Append only: ground stations' saved parameter files, and scripts that read by
+#: index, depend on it.
+MAVLINK_ORDER = (
+    "service.takeoff_alt_m", "service.offboard_loss_timeout_s", "service.offboard_loss_land_after_s",
+    "service.disarm_after_land_s", "pd.position_kp", "pd.position_kd", "pd.attitude_kp", "pd.attitude_kd",
+    "lqr.q_diag", "lqr.r_diag", "integral.ki", "controller", "rates_hz.attitude", "rates_hz.position",
+    "tilt_max_deg", "service.geofence_max_hor_dist_m", "service.geofence_max_ver_dist_m",
+    "luukkonen_pd.position_kp", "luukkonen_pd.position_kd", "luukkonen_pd.position_kdd",
+    "luukkonen_pd.attitude_kp", "luukkonen_pd.attitude_kd", "se3.kx", "se3.kv", "se3.kR", "se3.kOmega",
+    "service.datalink_loss_timeout_s", "service.datalink_loss_action", "service.geofence_action",
+    "service.geofence_land_after_s", "service.disarm_preflight_s",
+)
+
 
 @dataclass(frozen=True)
 class ParamSpec:
+    """One MAVLink parameter: a row of the table, generated from its declaration ``param``."""
+
     name16: str  # MAVLink param_id
     yaml_key: str  # dotted key in the params YAML, [i] for a vector entry; service.<ServiceParams field>
     type: str  # 'REAL32' | 'INT32'
@@ -81,99 +112,59 @@ class ParamSpec:
     maximum: float
     description: str
     read_only_when_armed: bool = False
+    param: Param | None = field(default=None, compare=False, repr=False)  # the declaration
 
 
-def _axes(prefix: str, key: str, axes: str, unit: str, lo: float, hi: float, what: str) -> tuple[ParamSpec, ...]:
-    return tuple(
-        ParamSpec(f"{prefix}_{a}", f"{key}[{i}]", "REAL32", unit, lo, hi, f"{what}, {a.lower()}")
-        for i, a in enumerate(axes.split())
-    )
+def _declarations() -> dict[str, Param]:
+    out: dict[str, Param] = {}
+    for spec in (*gains_sections(), *DAEMON_SECTIONS):
+        for param in spec.params:
+            if param.mavlink:
+                out[spec.dotted(param)] = param
+    return out
 
 
-_Q_NAMES = "X Y Z R P YW VX VY VZ WR WP WY".split()  # seed 000 order: x y z roll pitch yaw, rates
-_R_NAMES = "T R P Y".split()  # thrust, roll, pitch, yaw torque
+def _table(order: tuple[str, ...]) -> tuple[ParamSpec, ...]:
+    exposed = _declarations()
+    unlisted = sorted(set(exposed) - set(order))
+    unknown = sorted(set(order) - set(exposed))
+    if unlisted or unknown or len(set(order)) != len(order):
+        raise RuntimeError(f"MAVLINK_ORDER must list each declared MAVLink parameter once: not listed {unlisted}, "
+                           f"not declared {unknown}")
+    rows = []
+    for key in order:
+        param = exposed[key]
+        mavlink_range = param.mavlink_range
+        type_name = "INT32" if param.type in (INT, CHOICE) else "REAL32"
+        for i, name in enumerate(param.mavlink):
+            rows.append(ParamSpec(
+                name, f"{key}[{i}]" if param.length else key, type_name, param.unit, mavlink_range.minimum,
+                mavlink_range.maximum, f"{param.description}, {param.entries[i]}" if param.entries else
+                param.description, param.read_only_when_armed, param))
+    return tuple(rows)
+
 
 #: The parameter table. Index = position. Append only, so indices stay stable.
-PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec("MIS_TAKEOFF_ALT", "service.takeoff_alt_m", "REAL32", "m", 0.2, 10.0,
-              "Takeoff altitude used when NAV_TAKEOFF gives NaN (MAVSDK)"),
-    ParamSpec("COM_OF_LOSS_T", "service.offboard_loss_timeout_s", "REAL32", "s", 0.1, 10.0,
-              "Offboard setpoint loss timeout before HOLD"),
-    ParamSpec("COM_OBL_LAND_T", "service.offboard_loss_land_after_s", "REAL32", "s", 0.0, 60.0,
-              "After offboard loss, hold this long, then LAND"),
-    ParamSpec("COM_DISARM_LAND", "service.disarm_after_land_s", "REAL32", "s", 0.0, 10.0,
-              "Auto-disarm this long after landing"),
-    *_axes("PD_POS_KP", "pd.position_kp", "X Y Z", "1/s^2", 0.0, 100.0, "PD position P gain"),
-    *_axes("PD_POS_KD", "pd.position_kd", "X Y Z", "1/s", 0.0, 50.0, "PD position D gain"),
-    *_axes("PD_ATT_KP", "pd.attitude_kp", "R P Y", "1/s^2", 0.0, 5000.0, "PD attitude P gain"),
-    *_axes("PD_ATT_KD", "pd.attitude_kd", "R P Y", "1/s", 0.0, 500.0, "PD attitude D gain"),
-    *(ParamSpec(f"LQR_Q_{n}", f"lqr.q_diag[{i}]", "REAL32", "", 0.0, 1.0e6, f"LQR state weight Q[{i}]")
-      for i, n in enumerate(_Q_NAMES)),
-    *(ParamSpec(f"LQR_R_{n}", f"lqr.r_diag[{i}]", "REAL32", "", 1.0e-6, 1.0e6, f"LQR input weight R[{i}]")
-      for i, n in enumerate(_R_NAMES)),
-    *_axes("INT_KI", "integral.ki", "X Y Z", "1/s^3", 0.0, 100.0, "Integral gain (every controller)"),
-    ParamSpec("CTRL_SEL", "controller", "INT32", "", 0, len(CONTROLLER_CHOICES) - 1,
-              "Controller: " + ", ".join(f"{i} {name}" for i, name in enumerate(CONTROLLER_CHOICES)),
-              read_only_when_armed=True),
-    ParamSpec("RATE_ATT_HZ", "rates_hz.attitude", "INT32", "Hz", 50, 1000,
-              "Attitude loop rate; divides physics, multiple of position", read_only_when_armed=True),
-    ParamSpec("RATE_POS_HZ", "rates_hz.position", "INT32", "Hz", 10, 1000,
-              "Position loop rate; divides the attitude rate", read_only_when_armed=True),
-    ParamSpec("TILT_MAX_DEG", "tilt_max_deg", "REAL32", "deg", 5.0, 80.0, "Tilt cone of the position loops"),
-    ParamSpec("GF_MAX_HOR_DIST", "service.geofence_max_hor_dist_m", "REAL32", "m", 0.0, 10000.0,
-              "Geofence radius around home, 0 off"),
-    ParamSpec("GF_MAX_VER_DIST", "service.geofence_max_ver_dist_m", "REAL32", "m", 0.0, 10000.0,
-              "Geofence height above home, 0 off"),
-    *_axes("LK_POS_KP", "luukkonen_pd.position_kp", "X Y Z", "1/s^2", 0.0, 100.0, "Luukkonen position P"),
-    *_axes("LK_POS_KD", "luukkonen_pd.position_kd", "X Y Z", "1/s", 0.0, 50.0, "Luukkonen position D"),
-    *_axes("LK_POS_KDD", "luukkonen_pd.position_kdd", "X Y Z", "", 0.0, 2.0, "Luukkonen accel feed-forward"),
-    *_axes("LK_ATT_KP", "luukkonen_pd.attitude_kp", "R P Y", "1/s^2", 0.0, 5000.0, "Luukkonen attitude P"),
-    *_axes("LK_ATT_KD", "luukkonen_pd.attitude_kd", "R P Y", "1/s", 0.0, 500.0, "Luukkonen attitude D"),
-    *_axes("SE3_KX", "se3.kx", "X Y Z", "1/s^2", 0.0, 200.0, "SE(3) position gain"),
-    *_axes("SE3_KV", "se3.kv", "X Y Z", "1/s", 0.0, 100.0, "SE(3) velocity gain"),
-    *_axes("SE3_KR", "se3.kR", "R P Y", "1/s^2", 0.0, 5000.0, "SE(3) attitude gain"),
-    *_axes("SE3_KW", "se3.kOmega", "R P Y", "1/s", 0.0, 500.0, "SE(3) body-rate gain"),
-    ParamSpec("COM_DL_LOSS_T", "service.datalink_loss_timeout_s", "INT32", "s", 5, 300,
-              "Ground-station heartbeat loss time before NAV_DLL_ACT (PX4: int, 5..300)"),
-    ParamSpec("NAV_DLL_ACT", "service.datalink_loss_action", "INT32", "", 0, 3,
-              "Ground-station loss action: 0 none, 1 hold, 2 return, 3 land"),
-    ParamSpec("GF_ACTION", "service.geofence_action", "INT32", "", 0, 5,
-              "Geofence breach: 0 none, 1 warn, 2 hold then land, 3 return, 5 land"),
-    ParamSpec("GF_LAND_T", "service.geofence_land_after_s", "REAL32", "s", -1.0, 600.0,
-              "After a geofence hold, land after this long; negative holds"),
-    ParamSpec("COM_DISARM_PRFLT", "service.disarm_preflight_s", "REAL32", "s", -1.0, 600.0,
-              "Disarm if no takeoff this long after arming; <= 0 off"),
-)
-
-#: YAML vector key -> (FlightParams field, field of that sub-dataclass).
-_VECTORS = {
-    "pd.position_kp": ("pd_position", "kp"), "pd.position_kd": ("pd_position", "kd"),
-    "pd.attitude_kp": ("pd_attitude", "kp"), "pd.attitude_kd": ("pd_attitude", "kd"),
-    "lqr.q_diag": ("lqr", "q_diag"), "lqr.r_diag": ("lqr", "r_diag"), "integral.ki": ("integral", "ki"),
-    "luukkonen_pd.position_kp": ("luukkonen", "position_kp"), "luukkonen_pd.position_kd": ("luukkonen", "position_kd"),
-    "luukkonen_pd.position_kdd": ("luukkonen", "position_kdd"),
-    "luukkonen_pd.attitude_kp": ("luukkonen", "attitude_kp"), "luukkonen_pd.attitude_kd": ("luukkonen", "attitude_kd"),
-    "se3.kx": ("se3", "kx"), "se3.kv": ("se3", "kv"), "se3.kR": ("se3", "kR"), "se3.kOmega": ("se3", "kOmega"),
-}
+PARAMETERS: tuple[ParamSpec, ...] = _table(MAVLINK_ORDER)
 
 _BY_NAME = {spec.name16: i for i, spec in enumerate(PARAMETERS)}
+#: Dotted key -> MAVLink name, for a refusal's wording (a key no ground station sees keeps its key).
+_NAME_OF_KEY = {spec.yaml_key: spec.name16 for spec in PARAMETERS}
 
 
-def _split(yaml_key: str) -> tuple[str, int]:
+def _split(yaml_key: str) -> tuple[str, int | None]:
     base, _, rest = yaml_key.partition("[")
-    return base, int(rest[:-1])
+    return base, (int(rest[:-1]) if rest else None)
 
 
 def _float32(value: float) -> float:
-    try:
-        return struct.unpack("<f", struct.pack("<f", value))[0]
-    except OverflowError:
-        return math.inf if value > 0 else -math.inf
+    return float32(value)
 
 
 def check_value(spec: ParamSpec, value) -> tuple[float | int | None, str | None]:
     """``value`` as ``spec`` stores it (REAL32 rounded to float32), or ``(None, reason)``:
-    type, finiteness, declared range, and the rules that concern this value alone."""
+    type, finiteness, declared range (the declaration's own check, which the file loader makes
+    too), and the values the declaration refuses within its range (GF_ACTION 4)."""
     name = spec.name16
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return None, f"{name}: not a number"
@@ -181,18 +172,27 @@ def check_value(spec: ParamSpec, value) -> tuple[float | int | None, str | None]
         if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
             return None, f"{name}: must be an integer"
         value = int(value)
-        low, high = spec.minimum, spec.maximum
     else:
         value = _float32(float(value))
         if not math.isfinite(value):
             return None, f"{name}: not finite"
-        # the bounds as a ground station sees them: float32(1e-6) is a hair under 1e-6
-        low, high = _float32(spec.minimum), _float32(spec.maximum)
-    if not low <= value <= high:
+    param = spec.param
+    if param is None:  # a row made by hand: its own bounds
+        outside = not spec.minimum <= value <= spec.maximum
+        unsupported = None
+    else:
+        outside = (param.mavlink_range.violation(value) if param.type == CHOICE else param.range_violation(value))
+        unsupported = param.unsupported_violation(value)
+    if outside:
         return None, f"{name} {value:g} outside {spec.minimum:g}..{spec.maximum:g}"
-    if name == "GF_ACTION" and value == 4:
-        return None, "GF_ACTION 4 (terminate) is not supported"
+    if unsupported:
+        return None, f"{name} {unsupported}"
     return value, None
+
+
+def mavlink_name(key: str) -> str:
+    """How a refusal calls the parameter at dotted ``key``: its MAVLink name if it has one."""
+    return _NAME_OF_KEY.get(key, key)
 
 
 class ParameterStore:
@@ -201,25 +201,36 @@ class ParameterStore:
     def __init__(self, setup: Setup, service: ServiceParams, controller: str = "pd") -> None:
         self.setup = setup
         self.base_service = service
-        self.values: list[float | int] = [self._initial(spec, setup.params, service, controller) for spec in PARAMETERS]
+        #: every gains, service and controller value by dotted key, as the files write them
+        self._initial_values = {
+            **flatten(gains_sections(), setup.params),
+            **flatten((SERVICE_SECTION,), service),
+            "controller": CONTROLLER_CHOICES.index(controller) if controller in CONTROLLER_CHOICES else 0,
+        }
+        self.values: list[float | int] = [self._initial(spec) for spec in PARAMETERS]
 
-    @staticmethod
-    def _initial(spec: ParamSpec, p: FlightParams, service: ServiceParams, controller: str) -> float | int:
-        key = spec.yaml_key
-        if key.startswith("service."):
-            value = getattr(service, key[8:])
-            return int(value) if spec.type == "INT32" else float(value)
-        if key == "controller":
-            return CONTROLLER_CHOICES.index(controller) if controller in CONTROLLER_CHOICES else 0
-        if key == "rates_hz.attitude":
-            return int(round(p.rates.attitude_hz))
-        if key == "rates_hz.position":
-            return int(round(p.rates.position_hz))
-        if key == "tilt_max_deg":
-            return math.degrees(p.tilt_max_rad)
-        base, i = _split(key)
-        section, field = _VECTORS[base]
-        return float(getattr(getattr(p, section), field)[i])
+    def _initial(self, spec: ParamSpec) -> float | int:
+        base, i = _split(spec.yaml_key)
+        value = self._initial_values[base]
+        value = value[i] if i is not None else value
+        return int(value) if spec.type == "INT32" else float(value)
+
+    def document(self, change: tuple[int, float | int] | None = None) -> dict[str, object]:
+        """Every value by dotted key: the initial ones with the store's values (and ``change``,
+        ``(index, value)``, if given) put where their ``yaml_key`` says."""
+        doc = dict(self._initial_values)
+        values = list(self.values)
+        if change is not None:
+            values[change[0]] = change[1]
+        for spec, value in zip(PARAMETERS, values):
+            base, i = _split(spec.yaml_key)
+            if i is None:
+                doc[base] = value
+            else:
+                vector = list(doc[base])  # type: ignore[arg-type]
+                vector[i] = value
+                doc[base] = tuple(vector)
+        return doc
 
     # -- lookup ----------------------------------------------------------------------------------
 
@@ -256,28 +267,29 @@ class ParameterStore:
             return None, reason
         if spec.read_only_when_armed and armed:
             return None, f"{name} is read-only while armed"
-        reason = self._cross_check(name, value)
+        reason = self._rules(index, value)
         if reason:
             return None, reason
         return value, None
 
-    def _cross_check(self, name: str, value) -> str | None:
-        physics = self.setup.params.rates.physics_hz
-        if name == "RATE_ATT_HZ":
-            if abs(physics / value - round(physics / value)) > 1e-9:
-                return f"RATE_ATT_HZ must divide physics {physics:g} Hz"
-            position = self.get("RATE_POS_HZ")
-            if position > value or value % position:
-                return f"RATE_ATT_HZ must be a multiple of RATE_POS_HZ {position}"
-        if name == "RATE_POS_HZ":
-            attitude = self.get("RATE_ATT_HZ")
-            if value > attitude or attitude % value:
-                return f"RATE_POS_HZ must divide RATE_ATT_HZ {attitude}"
+    def _rules(self, index: int, value) -> str | None:
+        """The declared rules the set would break: the parameter's value rule (on the whole
+        vector it is an entry of), then every rule across keys that reads it, the file loader's."""
+        spec = PARAMETERS[index]
+        key = _split(spec.yaml_key)[0]
+        doc = self.document((index, value))
+        if spec.param is not None and spec.param.rule is not None:
+            message = spec.param.rule(doc[key])
+            if message:
+                return f"{spec.name16}: {message}"
+        rules = [r for s in gains_sections() for r in s.rules if key in r.keys]
+        for at, message in rule_violations(rules, doc, mavlink_name):
+            return f"{mavlink_name(at)} {message}"
         return None
 
     def set(self, name: str, value, armed: bool, param_type: str | None = None) -> tuple[bool, str | None]:
         """Set ``name`` if the range, type (``param_type`` as sent, if given), armed state
-        and cross-checks allow it: ``(accepted, reason refused)``."""
+        and rules allow it: ``(accepted, reason refused)``."""
         stored, reason = self.check(name, value, armed, param_type)
         if reason is not None:
             return False, reason
@@ -287,25 +299,12 @@ class ParameterStore:
     # -- parameter dataclasses from the values ------------------------------------------------------
 
     def flight_params(self) -> FlightParams:
-        p = self.setup.params
-        vectors: dict[str, list[float]] = {}
-        for spec, value in zip(PARAMETERS, self.values):
-            base = spec.yaml_key.partition("[")[0]
-            if base in _VECTORS:
-                section, field = _VECTORS[base]
-                vec = vectors.setdefault(base, list(getattr(getattr(p, section), field)))
-                vec[_split(spec.yaml_key)[1]] = float(value)
-        sections: dict[str, dict[str, tuple[float, ...]]] = {}
-        for base, vec in vectors.items():
-            section, field = _VECTORS[base]
-            sections.setdefault(section, {})[field] = tuple(vec)
-        changes = {section: replace(getattr(p, section), **fields) for section, fields in sections.items()}
-        return replace(
-            p,
-            rates=Rates(p.rates.physics_hz, float(self.get("RATE_ATT_HZ")), float(self.get("RATE_POS_HZ"))),
-            tilt_max_rad=math.radians(float(self.get("TILT_MAX_DEG"))),
-            **changes,
-        )
+        """The setup's flight parameters with the store's values: each settings object that a
+        changed value feeds is built anew from the declarations, the others are kept as they are."""
+        doc = self.document()
+        changed = [k for k, v in doc.items() if v != self._initial_values[k]]
+        sections = gains_sections()
+        return replace(self.setup.params, **build(sections, doc, only=attributes_fed(sections, changed)))
 
     def service_params(self) -> ServiceParams:
         fields = {spec.yaml_key[8:]: (int(v) if spec.type == "INT32" else float(v))
