@@ -1,99 +1,16 @@
-# Seed 001 exactly: tables 2 and 3 of the course report, for reproducing its result.
-# This preset does not fly (README "Why the seed 001 table diverges"); tests/test_seed_gains.py pins that.
+# Seed 001's PD tables (tables 2 and 3 of the course report), for reproducing its result.
+# An overlay of gains.yaml: it holds only the keys it changes, every other key is gains.yaml's
+# (docs/parameters.md, "Overlays"). The position gains are seed 001's table 2, which
+# gains.yaml keeps exactly. This preset does not fly: tests/test_seed_gains.py pins that
+# (linear and nonlinear) and pins the seed's numbers of both tables.
 
-rates_hz:
-  physics: 1000        # plant integration (RK4); crazyflie-firmware main loop RATE_MAIN_LOOP 1000 Hz
-  attitude: 500        # attitude + rate loop; crazyflie-firmware ATTITUDE_RATE 500 Hz
-  position: 100        # position loop; crazyflie-firmware POSITION_RATE 100 Hz
+base: gains.yaml
 
-tilt_max_deg: 35.0     # tilt cone for the position loops (PX4 MPC_TILTMAX_AIR default 45; tighter for a 30 g vehicle)
-
-motor_lag_compensation:
-  # Lead through an internal first-order motor model (flightctl.controllers.pipeline.MotorLagCompensator):
-  # the rotors approach a new command with this time constant instead of the motor's own.
-  # 0 disables. Ineffective (pass-through) when the airframe's motor is already faster.
-  effective_time_constant_s: 0.015
-
-integral:              # integral action for every controller (flightctl.controllers.integral)
+integral:
   ki: [0.0, 0.0, 0.0]    # 1/s^3 per axis x y z; off: seed 001 has no integral term
-  limit_m_s2: 3.0                   # anti-windup clamp on the integral's acceleration (~30 % of g)
-  engage_error_m: 0.3               # integral separation: integrate only within this position error
 
-pd:                    # cascaded PD (seed 001 structure)
-  position_kp: [17.0, 17.0, 12.0]   # 1/s^2: seed 001 table 2, kept exactly
-  position_kd: [16.4, 16.4, 10.0]   # 1/s:   seed 001 table 2, kept exactly
+pd:
   # Attitude: seed 001 table 3, exactly. Its roll/pitch loop (5.5 rad/s) is slower than the
-  # position loop it serves, so the cascade is unstable.
+  # position loop it serves, so the cascade is unstable (poles 0.55 +- 5.6j).
   attitude_kp: [30.0, 30.0, 20.0]     # seed 001 table 3, exactly
   attitude_kd: [15.0, 15.0, 18.0]     # seed 001 table 3, exactly
-
-luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); the seeds give no Crazyflie gains, these are ours
-  position_kp: [30.0, 30.0, 20.0]   # 1/s^2
-  position_kd: [11.0, 11.0, 9.0]    # 1/s
-  position_kdd: [1.0, 1.0, 1.0]     # acceleration feed-forward weight (seed's K_DD)
-  attitude_kp: [900.0, 900.0, 100.0]  # 1/s^2, Euler-angle PD
-  attitude_kd: [60.0, 60.0, 20.0]     # 1/s
-
-se3:                   # geometric tracking on SE(3) (Lee, Leok, McClamroch, CDC 2010); not in the seeds
-  kx: [40.0, 40.0, 20.0]            # 1/s^2, times the mass
-  kv: [12.0, 12.0, 9.0]             # 1/s, times the mass
-  kR: [900.0, 900.0, 100.0]         # 1/s^2, times the inertia; stable with 0.005-0.072 s motors
-  kOmega: [60.0, 60.0, 20.0]        # 1/s, times the inertia
-
-feedback_linearization: # seed 002's dynamic feedback linearization (flightctl.controllers.feedback_linearization)
-  # Error polynomial (s^2 + 2 z_o w_o s + w_o^2)(s^2 + 2 z_i w_i s + w_i^2) for each of x, y, z: pole
-  # placement from the actuator, where seed 002 drew random gains until A was Hurwitz. Pairs are
-  # [natural frequency rad/s, damping]; damping > 0 makes each pair Hurwitz.
-  position_inner_pole_pair: [20.0, 1.0]  # thrust vector: 0.3 / tau_eff (15 ms lag-compensated motor), lagged-loop damping 0.37; damping 0.8 tumbles from 2 of 33 offsets at tau 0.072 s
-  position_outer_pole_pair: [8.0, 1.0]   # position: w_i / 2.5, critically damped (poles -8, -8, -20, -20); 10 rad/s loses the circle at tau 0.072 s
-  yaw_pole_pair: [10.0, 1.0]             # psi'' = -20 e' - 100 e: the se3 yaw loop's 100/20
-  max_speed_m_s: 2.0                     # soft cap on the position error's velocity correction: none or 5 m/s loses 4-5 of 11 2 m offsets at tau 0.072 s, 3 m/s holds; 2 keeps margin
-  min_thrust_weight_fraction: 0.3        # zero-thrust singularity guard, thrust floor: at 0.1 or 0.2, 4-6 of 44 offsets (0.5-3 m) tumble with a 0.1 s motor
-  max_thrust_rotor_fraction: 0.9         # thrust cap: 90 % of 4 k_f w_max, leaving torque headroom (as the compensator's clamp)
-
-lqr:                   # LQR on the hover linearisation (seed 000 eq. 4)
-  # State weights in seed 000 order: x y z roll pitch yaw vx vy vz roll_rate pitch_rate yaw_rate.
-  # Chosen (Bryson-style, then tuned in simulation over motor lags 0.005-0.072 s) against the
-  # seed's R: with R = 1 on torques of ~1e-5 N m, angle weights ~1e-5 and rate weights ~1e-7
-  # put the attitude loop near 20-30 rad/s. The rate weights are raised (K_rate / K_angle
-  # 0.065 s) until a large-angle recovery survives the slowest motor (0.072 s): when the
-  # rotors saturate the lag compensation can do nothing and a stiffer loop limit-cycles.
-  # Position ~3-4 rad/s, well damped (1 m step: no overshoot, 2 % settling ~0.9 s).
-  q_diag: [8.0e-4, 8.0e-4, 0.013, 1.6e-5, 1.6e-5, 8.4e-6, 1.6e-5, 1.6e-5, 0.001, 3.0e-7, 3.0e-7, 5.0e-8]
-  r_diag: [0.1, 1.0, 1.0, 1.0]      # seed 001 R = diag(0.1, 1, 1, 1), kept exactly
-  discrete: false                   # true: dlqr at the attitude rate (seed 001's discrete form)
-  max_position_error_m: 1.0         # position error clamp keeping the linear model valid
-
-mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2), flightctl.controllers.mpc
-  rate_hz: 50                       # re-solve rate and model step dt = 1/rate (issue 5: >= 50 Hz); must divide rates_hz.attitude
-  horizon_steps: 20                 # N (issue 5: about 20): 0.4 s of preview at 50 Hz
-  # Q on the 12 states (seed 000 order: x y z roll pitch yaw vx vy vz roll_rate pitch_rate yaw_rate),
-  # Bryson's rule (Bryson and Ho 1975, 1/max_error^2): 1 cm position, ~0.3 rad attitude,
-  # ~0.3 m/s velocity, ~10 rad/s rates; the velocity is weighted lightly on purpose so the
-  # preview can brake before a velocity step of the reference (README "MPC").
-  state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
-  rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, a fifth of the 0.144 N range
-  model_motor_lag: true             # rotor thrusts as first-order lagged states (motor_time_constant_s); the MPC plans the lead
-  envelope_position_m: 0.15         # the linear model's reach: beyond this position error (or tilt) the hover LQR flies,
-  envelope_tilt_deg: 60.0           # back to the MPC within half of both (measured: README "MPC")
-  solve_time_budget_s: 0.01         # replan CPU time (s) beyond which it is late -> hover LQR until the next one; half the 20 ms period
-  max_iterations: 200               # OSQP max_iter (~5 ms here); measured at most 40 in flight, 35 on re-entering the envelope
-  rho: 1.0                          # OSQP's initial ADMM step: OSQP's 0.1 took 200 iterations on re-entry, 0.3 70, 1 35, 3 35, 10 230
-  eps_abs: 1.0e-4                   # OSQP tolerances (Stellato et al. 2020; OSQP's default is 1e-3)
-  eps_rel: 1.0e-4
-  unconstrained_shortcut: true      # the bound-free optimum (Riccati, exact) is the QP's when it keeps every rotor bound: OSQP solves only the replans where it does not (flightctl.controllers.mpc)
-
-nmpc:                  # nonlinear MPC, direct multiple shooting on the quaternion model (issue 5 item 2, the CasADi option), flightctl.controllers.nmpc
-  rate_hz: 50                       # solve rate and shooting interval dt = 1/rate (the LTV MPC's, issue 5: >= 50 Hz); must divide rates_hz.attitude
-  horizon_steps: 20                 # N: 0.4 s of preview, the LTV MPC's (issue 5: about 20)
-  rk4_substeps: 1                   # RK4 steps of the rigid body per 20 ms interval (the lag is exact): measured the same circle RMSE as 2 (7.53 mm) at half the solve time
-  # Q on position, attitude (rotation vector), velocity, body rate: the LTV MPC's Bryson weights
-  # (Bryson and Ho 1975), whose Euler-angle errors and rates are these to first order.
-  state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
-  rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, the LTV MPC's
-  solver: fatrop                    # CasADi's structure-exploiting interior point (Vanroye et al. 2023); ipopt also works, slower (README "nmpc")
-  max_iterations: 30                # solver iteration limit; measured at most 15 on the circles and the diamond (their start)
-  envelope_position_m: 0.3          # beyond this position error (or tilt) the hover LQR flies, back within half of both:
-  envelope_tilt_deg: 60.0           # from 1.4 m off a solve did not converge in 200 iterations; with 0.3 m, hover from 0.5 m and 2 m: no failure, at most 8 iterations
-  tolerance: 1.0e-6                 # the solver's convergence tolerance (Fatrop's and IPOPT's default is 1e-8; commands are in N, ~0.1 N)
-  solve_time_budget_s: 1.0          # CPU s beyond which a solve is late -> hover LQR until the next. In-process flights (fly, compare) wait for the solver, and a budget near the 8-22 ms solves made results machine-dependent; a real-time host would need <= 0.018 (below the 20 ms period) and a faster solve

@@ -8,7 +8,7 @@ the rule that was broken, e.g.::
 
 A file may be an *overlay*: a top-level ``base: FILE`` (a path relative to the overlay's own
 folder) names the file it changes, and the overlay holds only the keys it changes
-(:func:`load_layered_mapping`). The parameters themselves are declared in
+(:func:`load_layered_mapping`); an error names the file the offending value came from. The parameters themselves are declared in
 :mod:`flightctl.core.paramspec`.
 """
 
@@ -103,8 +103,10 @@ def load_layered_mapping(path: str | Path) -> tuple[dict[str, Any], dict[str, st
     key's value came from (empty for a file without ``base:``; a key not in it is the file's).
 
     Merging: a mapping in the overlay merges key by key into the base's; any other value (a
-    number, a vector, a name) replaces the base's whole. Every key of an overlay must exist in
-    its base, so a misspelt key is an error, not a new key. A base may itself be an overlay."""
+    number, a vector, a name) replaces the base's whole, and a key the base lacks is added (the
+    optional ``service:`` keys of a gains file). The loaders check the merged mapping as a whole
+    file, so a misspelt key is still an unknown key, and its origin is the overlay. A base may
+    itself be an overlay."""
     return _layered(Path(path), ())
 
 
@@ -122,7 +124,7 @@ def _layered(path: Path, chain: tuple[str, ...]) -> tuple[dict[str, Any], dict[s
         raise ParamError(source, BASE_KEY, f"{base_path} is based on this file again (a cycle)")
     base, base_origins = _layered(base_path, (*chain, here))
     origins = {key: base_origins.get(key, str(base_path)) for key in _dotted_keys(base)}
-    _merge(base, data, source, str(base_path), "", origins)
+    _merge(base, data, source, "", origins)
     return base, origins
 
 
@@ -134,16 +136,11 @@ def _dotted_keys(node: Mapping[str, Any], prefix: str = "") -> Iterable[str]:
             yield from _dotted_keys(value, dotted + ".")
 
 
-def _merge(base: dict[str, Any], overlay: Mapping[str, Any], source: str, base_source: str, prefix: str,
-           origins: dict[str, str]) -> None:
+def _merge(base: dict[str, Any], overlay: Mapping[str, Any], source: str, prefix: str, origins: dict[str, str]) -> None:
     for key, value in overlay.items():
         dotted = f"{prefix}{key}"
-        if key not in base:
-            known = ", ".join(sorted(map(str, base)))
-            raise ParamError(source, dotted, f"not a key of the base file {base_source} (an overlay only changes "
-                                             f"keys of its base; known here: {known})")
-        if isinstance(value, dict) and isinstance(base[key], dict):
-            _merge(base[key], value, source, base_source, dotted + ".", origins)
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value, source, dotted + ".", origins)
         else:
             base[key] = _deep_copy(value)
             for inner in [k for k in origins if k == dotted or k.startswith(dotted + ".")]:
