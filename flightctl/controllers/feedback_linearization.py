@@ -261,7 +261,7 @@ def _outer_slower(values, names) -> str | None:
 
 
 def _pole_pair(key: str, field: str, what: str) -> Param:
-    return Param(key, REAL, "rad/s, 1", f"{what}: [natural frequency, damping]", length=2,
+    return Param(key, REAL, "rad/s, 1", what, length=2,
                  entries=("natural frequency", "damping"), rule=hurwitz_pair, field=field,
                  to_settings=lambda v: PolePair(*v), from_settings=lambda p: (p.natural_frequency_rad_s, p.damping))
 

@@ -29,8 +29,8 @@ LQR_SECTION = SectionSpec(
     params=(
         Param("q_diag", REAL, "", "State weights Q (diagonal), 1 / (unit of the state)^2", closed(0.0, 1.0e6),
               12, STATES, rule=positive_semidefinite, mavlink=_Q_NAMES),
-        Param("r_diag", REAL, "", "Input weights R (diagonal): thrust (1/N^2), roll, pitch and yaw torque "
-              "(1/(N m)^2)", closed(1.0e-6, 1.0e6), 4, ("thrust", "roll torque", "pitch torque", "yaw torque"),
+        Param("r_diag", REAL, "", "Input weights R (diagonal), 1/N^2 on thrust and 1/(N m)^2 on the torques",
+              closed(1.0e-6, 1.0e6), 4, ("thrust", "roll torque", "pitch torque", "yaw torque"),
               rule=positive_definite, mavlink=_R_NAMES),
         Param("discrete", BOOL, "", "Design by the discrete Riccati equation at the attitude rate (seed 001) "
               "instead of the continuous one (seed 000)"),
