@@ -143,7 +143,7 @@ _ANGLES = (3, 4, 5)
 
 @dataclass(frozen=True)
 class MPCSettings:
-    """The ``mpc:`` section of ``params/gains.yaml`` (validated in :mod:`flightctl.params`)."""
+    """The ``mpc:`` section of ``params/gains.yaml`` (declared by :data:`MPC_SECTION`)."""
 
     rate_hz: float  # solve rate; also the model step dt = 1 / rate_hz
     horizon_steps: int  # N

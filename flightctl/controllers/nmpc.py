@@ -98,7 +98,7 @@ def import_casadi():
 
 @dataclass(frozen=True)
 class NMPCSettings:
-    """The ``nmpc:`` section of ``params/gains.yaml`` (validated in :mod:`flightctl.params`)."""
+    """The ``nmpc:`` section of ``params/gains.yaml`` (declared by :data:`NMPC_SECTION`)."""
 
     rate_hz: float  # solve rate; also the shooting interval dt = 1 / rate_hz
     horizon_steps: int  # N
