@@ -93,7 +93,8 @@ RATES_SECTION = SectionSpec(
 TOP_SECTION = SectionSpec(
     "", "Keys at the top level of the gains file.",
     params=(
-        Param("tilt_max_deg", REAL, "deg", "Tilt cone of the position loops (every controller)", TILT_MAX_RANGE_DEG,
+        Param("tilt_max_deg", REAL, "deg", "Tilt cone of the position loops (every controller); above 80 deg it "
+              "limits nothing a multirotor can fly, below 5 it leaves little horizontal control", TILT_MAX_RANGE_DEG,
               field="tilt_max_rad", to_settings=math.radians, from_settings=math.degrees,
               mavlink=("TILT_MAX_DEG",)),
     ),
@@ -112,7 +113,8 @@ MOTOR_LAG_SECTION = SectionSpec(
 INTEGRAL_SECTION = SectionSpec(
     "integral", "Integral action for every controller (flightctl.controllers.integral).",
     params=(
-        Param("ki", REAL, "1/s^3", "Integral gain per axis", closed(0.0, 100.0), 3, XYZ, mavlink=axes("INT_KI", "X Y Z")),
+        Param("ki", REAL, "1/s^3", "Integral gain per axis", closed(0.0, 100.0), 3, XYZ,
+              mavlink=axes("INT_KI", "X Y Z")),
         Param("limit_m_s2", REAL, "m/s^2", "Anti-windup clamp on the integral's acceleration", at_least(0.0)),
         Param("engage_error_m", REAL, "m", "Integral separation: integrate only within this position error",
               at_least(0.0)),

@@ -142,6 +142,24 @@ def test_gains_file_option_is_used(capsys, tmp_path):
     assert fly_json(capsys, *args, "--gains", str(path))["rmse_m"] != fly_json(capsys, *args)["rmse_m"]
 
 
+def test_an_overlay_gains_file_flies_as_the_whole_file_it_stands_for(capsys, tmp_path):
+    """--gains takes an overlay (base: plus the keys it changes) as it takes a whole file."""
+    data = yaml.safe_load(Path(DEFAULT_GAINS_PATH).read_text(encoding="utf-8"))
+    data["pd"]["position_kp"] = [5.0, 5.0, 5.0]
+    whole = tmp_path / "whole.yaml"
+    whole.write_text(yaml.safe_dump(data), encoding="utf-8")
+    overlay = tmp_path / "overlay.yaml"
+    overlay.write_text(f"base: {DEFAULT_GAINS_PATH}\npd:\n  position_kp: [5.0, 5.0, 5.0]\n", encoding="utf-8")
+    args = ("--trajectory", "circle", "--duration", "1")
+    by_overlay = fly_json(capsys, *args, "--gains", str(overlay))["rmse_m"]
+    assert by_overlay == fly_json(capsys, *args, "--gains", str(whole))["rmse_m"]
+    code, _, err = run(capsys, "fly", *args, "--gains", str(tmp_path / "bad.yaml"))
+    assert code == 2 and "cannot read file" in err
+    (tmp_path / "bad.yaml").write_text("base: overlay.yaml\ntilt_max_deg: 85\n", encoding="utf-8")
+    code, _, err = run(capsys, "fly", *args, "--gains", str(tmp_path / "bad.yaml"))
+    assert_clean_failure(code, err, f"{tmp_path / 'bad.yaml'}: tilt_max_deg: must be <= 80 (got 85)")
+
+
 # --------------------------------------------------------------------------- bad input: exit 2, clear message
 
 

@@ -8,8 +8,8 @@ the rule that was broken, e.g.::
 
 A file may be an *overlay*: a top-level ``base: FILE`` (a path relative to the overlay's own
 folder) names the file it changes, and the overlay holds only the keys it changes
-(:func:`load_layered_mapping`); an error names the file the offending value came from. The parameters themselves are declared in
-:mod:`flightctl.core.paramspec`.
+(:func:`load_layered_mapping`); an error names the file the offending value came from. The
+parameters themselves are declared in :mod:`flightctl.core.paramspec`.
 """
 
 from __future__ import annotations

@@ -167,11 +167,13 @@ class Param:
             raise ValueError(f"{self.key}: a choice needs its choices")
         if self.mavlink:
             if len(self.mavlink) != max(self.length, 1):
-                raise ValueError(f"{self.key}: one MAVLink name per entry ({len(self.mavlink)} for {max(self.length, 1)})")
+                raise ValueError(f"{self.key}: one MAVLink name per entry "
+                                 f"({len(self.mavlink)} for {max(self.length, 1)})")
             if self.type == BOOL:
                 raise ValueError(f"{self.key}: MAVLink carries numbers only")
             if self.type != CHOICE and not self.range.closed:
-                raise ValueError(f"{self.key}: a MAVLink parameter needs a closed range (min and max), not {self.range.text()}")
+                raise ValueError(f"{self.key}: a MAVLink parameter needs a closed range (min and max), "
+                                 f"not {self.range.text()}")
             too_long = [n for n in self.mavlink if len(n) > 16 or n != n.upper()]
             if too_long:
                 raise ValueError(f"{self.key}: MAVLink names are upper case, at most 16 characters: {too_long}")

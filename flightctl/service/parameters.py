@@ -46,8 +46,8 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 from flightctl.controllers.registry import REGISTRY, by_ctrl_sel
-from flightctl.core.paramspec import CHOICE, INT, Param, SectionSpec, attributes_fed, build, flatten, float32, \
-    rule_violations
+from flightctl.core.paramspec import CHOICE, INT, Param, SectionSpec, attributes_fed, build, declared, flatten, \
+    float32, rule_violations
 from flightctl.mavlink.param_values import (  # noqa: F401 - the protocol's encoding, re-exported for the service
     INT32_MAX,
     INT32_MIN,
@@ -116,12 +116,8 @@ class ParamSpec:
 
 
 def _declarations() -> dict[str, Param]:
-    out: dict[str, Param] = {}
-    for spec in (*gains_sections(), *DAEMON_SECTIONS):
-        for param in spec.params:
-            if param.mavlink:
-                out[spec.dotted(param)] = param
-    return out
+    """The declared parameters a ground station sees, by dotted key."""
+    return {key: p for key, p in declared((*gains_sections(), *DAEMON_SECTIONS)).items() if p.mavlink}
 
 
 def _table(order: tuple[str, ...]) -> tuple[ParamSpec, ...]:
@@ -157,8 +153,7 @@ def _split(yaml_key: str) -> tuple[str, int | None]:
     return base, (int(rest[:-1]) if rest else None)
 
 
-def _float32(value: float) -> float:
-    return float32(value)
+_float32 = float32
 
 
 def check_value(spec: ParamSpec, value) -> tuple[float | int | None, str | None]:
