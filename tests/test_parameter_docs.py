@@ -12,7 +12,8 @@ from flightctl.params import gains_sections
 from flightctl.parameter_docs import COMMAND, main, render
 from flightctl.service.parameters import DAEMON_SECTIONS, PARAMETERS
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
+ROOT = next(p for p in Path(__file__).resolve().parents if (p / "pyproject.toml").is_file())
+DOC = ROOT / "docs" / "parameters.md"
 
 
 def test_the_parameter_docs_are_fresh():

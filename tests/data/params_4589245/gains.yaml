@@ -1,5 +1,5 @@
 # Frozen copy of params/gains.yaml at commit 4589245 (before the presets became overlays), for
-# tests/test_param_declarations.py. Not loaded by flightctl.
+# the tests of one declaration per parameter (test_param_declarations.py). Not loaded by flightctl.
 # Flight-control parameters: the tuned defaults that fly (see README "Gains").
 # Loaded and validated by flightctl.params.load_flight_params. Units: SI; gains per axis.
 

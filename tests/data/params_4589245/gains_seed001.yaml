@@ -1,5 +1,5 @@
 # Frozen copy of params/gains_seed001.yaml at commit 4589245 (before the presets became overlays), for
-# tests/test_param_declarations.py. Not loaded by flightctl.
+# the tests of one declaration per parameter (test_param_declarations.py). Not loaded by flightctl.
 # Seed 001 exactly: tables 2 and 3 of the course report, for reproducing its result.
 # This preset does not fly (README "Why the seed 001 table diverges"); tests/test_seed_gains.py pins that.
 

@@ -1,5 +1,5 @@
 # Frozen copy of params/gains_tracking.yaml at commit 4589245 (before the presets became overlays), for
-# tests/test_param_declarations.py. Not loaded by flightctl.
+# the tests of one declaration per parameter (test_param_declarations.py). Not loaded by flightctl.
 # Tracking preset: the cascaded PD with faster position gains than seed 001 (README "Gains").
 # The best tracker we ship on the constant-rate circle; otherwise identical to gains.yaml.
 # Loaded and validated by flightctl.params.load_flight_params. Units: SI; gains per axis.
