@@ -371,15 +371,16 @@ def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup,
     effect (the loop grid and setup were once switched before the build), and a service
     parameter set while the build ran stays in force and in the store."""
     import asyncio
+    from dataclasses import replace
 
-    import flightctl.controllers.pipeline as pipeline_module
+    from flightctl.controllers.registry import REGISTRY
 
-    build = pipeline_module.build_pipeline
+    row = REGISTRY["mpc"]
 
-    def failing_at_250(controller, airframe, params, *args, **kwargs):
-        if controller == "mpc" and params.rates.attitude_hz == 250:
+    def failing_at_250(airframe, params, trajectory):
+        if params.rates.attitude_hz == 250:
             raise ValueError("the design failed")
-        return build(controller, airframe, params, *args, **kwargs)
+        return row.build(airframe, params, trajectory)
 
     async def run():
         d, link = _in_process_daemon(setup, "mpc")
@@ -387,7 +388,7 @@ def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup,
         await d.parameters.pending
         await asyncio.sleep(0)
         old_pipeline = d.pipeline
-        monkeypatch.setattr(pipeline_module, "build_pipeline", failing_at_250)
+        monkeypatch.setitem(REGISTRY, "mpc", replace(row, build=failing_at_250))
         assert _set(d, link, "RATE_ATT_HZ", 250) == 250  # echoed at once; the design runs off the tick
         assert _set(d, link, "COM_OF_LOSS_T", 2.5) == 2.5  # meanwhile
         await asyncio.wait([d.parameters.pending])

@@ -104,9 +104,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightctl.core.paramspec import REAL, Param, Rule, SectionSpec, above
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
-from flightctl.core.paramspec import REAL, Param, Rule, SectionSpec, above
 
 #: Floor on cos(roll) in the yaw inversion (roll within ~84 deg of level stays exact).
 MIN_COS_ROLL = 0.1
