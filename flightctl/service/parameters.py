@@ -10,12 +10,12 @@ pure store, thin plumbing.
   is its position, in the order of :data:`MAVLINK_ORDER`, so indices are stable across runs
   and releases that only append.
 * :class:`ParameterStore` holds the current values (initialised from the Setup and
-  ServiceParams in force) and validates sets without touching anything else: type, the
-  declared range (the file loader's decision: :meth:`Param.range_violation`), read-only while
-  armed, the parameter's value rule (Q >= 0, R > 0) and the rules across keys that the file
-  loader runs too (rates that divide, the MPCs' solve rates); :meth:`ParameterStore.flight_params`
-  and :meth:`ParameterStore.service_params` turn the values back into new (frozen) parameter
-  dataclasses.
+  ServiceParams in force) and validates sets (type, the declared range, read-only while
+  armed, the value rule such as R > 0, and the rules across keys the file loader runs: rates
+  that divide, the MPCs' solve rates) without
+  touching anything else; :meth:`ParameterStore.flight_params` and
+  :meth:`ParameterStore.service_params` turn the values back into new (frozen) parameter
+  dataclasses with :func:`dataclasses.replace`.
 * :class:`ParameterService` answers PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by name or
   index) and PARAM_SET for the daemon, and applies accepted changes.
 
