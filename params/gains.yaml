@@ -1,4 +1,4 @@
-# Flight-control parameters: the tuned defaults that fly (see README "Gains").
+# Flight-control parameters: the tuned defaults that fly (docs/controllers.md, "Gains"; every key in docs/parameters.md).
 # Loaded and validated by flightctl.params.load_flight_params. Units: SI; gains per axis.
 
 rates_hz:
@@ -23,7 +23,7 @@ pd:                    # cascaded PD (seed 001 structure)
   position_kp: [17.0, 17.0, 12.0]   # 1/s^2: seed 001 table 2, kept exactly
   position_kd: [16.4, 16.4, 10.0]   # 1/s:   seed 001 table 2, kept exactly
   # Attitude: seed 001 table 3 (30/30/20, 15/15/18) sits below its own position loop and
-  # cannot fly (README "Why the seed 001 table diverges"). These put the attitude loop
+  # cannot fly (docs/controllers.md, "Why seed 001's exact table cannot fly"). These put the attitude loop
   # well above the position loop: roll/pitch natural frequency 22 rad/s.
   attitude_kp: [484.0, 484.0, 100.0]  # 1/s^2
   attitude_kd: [40.0, 40.0, 20.0]     # 1/s
@@ -71,12 +71,12 @@ mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2
   # Q on the 12 states (seed 000 order: x y z roll pitch yaw vx vy vz roll_rate pitch_rate yaw_rate),
   # Bryson's rule (Bryson and Ho 1975, 1/max_error^2): 1 cm position, ~0.3 rad attitude,
   # ~0.3 m/s velocity, ~10 rad/s rates; the velocity is weighted lightly on purpose so the
-  # preview can brake before a velocity step of the reference (README "MPC").
+  # preview can brake before a velocity step of the reference (docs/controllers.md, "mpc").
   state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
   rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, a fifth of the 0.144 N range
   model_motor_lag: true             # rotor thrusts as first-order lagged states (motor_time_constant_s); the MPC plans the lead
   envelope_position_m: 0.15         # the linear model's reach: beyond this position error (or tilt) the hover LQR flies,
-  envelope_tilt_deg: 60.0           # back to the MPC within half of both (measured: README "MPC")
+  envelope_tilt_deg: 60.0           # back to the MPC within half of both (measured: tests/test_mpc.py)
   solve_time_budget_s: 0.01         # replan CPU time (s) beyond which it is late -> hover LQR until the next one; half the 20 ms period
   max_iterations: 200               # OSQP max_iter (~5 ms here); measured at most 40 in flight, 35 on re-entering the envelope
   rho: 1.0                          # OSQP's initial ADMM step: OSQP's 0.1 took 200 iterations on re-entry, 0.3 70, 1 35, 3 35, 10 230
@@ -92,7 +92,7 @@ nmpc:                  # nonlinear MPC, direct multiple shooting on the quaterni
   # (Bryson and Ho 1975), whose Euler-angle errors and rates are these to first order.
   state_weights: [1.0e4, 1.0e4, 1.0e4, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.01, 0.01, 0.01]
   rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, the LTV MPC's
-  solver: fatrop                    # CasADi's structure-exploiting interior point (Vanroye et al. 2023); ipopt also works, slower (README "nmpc")
+  solver: fatrop                    # CasADi's structure-exploiting interior point (Vanroye et al. 2023); ipopt also works, slower (docs/results.md, "NMPC")
   max_iterations: 30                # solver iteration limit; measured at most 15 on the circles and the diamond (their start)
   envelope_position_m: 0.3          # beyond this position error (or tilt) the hover LQR flies, back within half of both:
   envelope_tilt_deg: 60.0           # from 1.4 m off a solve did not converge in 200 iterations; with 0.3 m, hover from 0.5 m and 2 m: no failure, at most 8 iterations

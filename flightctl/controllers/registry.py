@@ -49,7 +49,8 @@ class ControllerSpec:
     ctrl_sel: int  #: its value of the CTRL_SEL parameter: stable, never reused
     #: the declaration of the gains-file section its settings live in (rows may share one:
     #: lqr and tvlqr fly the same ``lqr:`` weights)
-    section: SectionSpec
+    #: None for a controller whose settings are not read from the gains file
+    section: SectionSpec | None
     build: Builder
     summary: str  #: one line for ``--help`` and the docs
     #: its build solves a design problem (a Riccati equation, a QP's or NLP's set-up:
@@ -75,7 +76,8 @@ def register(spec: ControllerSpec) -> ControllerSpec:
         raise ValueError(f"CTRL_SEL {spec.ctrl_sel} is {taken[spec.ctrl_sel]!r}'s already")
     if spec.ctrl_sel < 0:
         raise ValueError(f"CTRL_SEL must be >= 0, got {spec.ctrl_sel}")
-    clash = [s.name for s in REGISTRY.values() if s.section.name == spec.section.name and s.section != spec.section]
+    clash = [s.name for s in REGISTRY.values() if spec.section is not None and s.section is not None
+             and s.section.name == spec.section.name and s.section != spec.section]
     if clash:
         raise ValueError(f"section {spec.section.name!r} is declared differently by {clash[0]!r}")
     REGISTRY[spec.name] = spec
@@ -96,7 +98,8 @@ def sections() -> tuple[SectionSpec, ...]:
     """The controllers' gains-file sections, each once, in table order."""
     out: dict[str, SectionSpec] = {}
     for spec in REGISTRY.values():
-        out.setdefault(spec.section.name, spec.section)
+        if spec.section is not None:
+            out.setdefault(spec.section.name, spec.section)
     return tuple(out.values())
 
 

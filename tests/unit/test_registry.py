@@ -51,7 +51,7 @@ def _build_toy(airframe: Airframe, params, trajectory) -> ToyHover:
 
 @pytest.fixture
 def toy():
-    spec = register(ControllerSpec("toy", 99, "pd", _build_toy, "a toy position PD (tests)"))
+    spec = register(ControllerSpec("toy", 99, None, _build_toy, "a toy position PD (tests)"))
     yield spec
     unregister("toy")
 
@@ -72,9 +72,9 @@ def test_a_registered_controller_flies_and_is_offered_by_the_command_line(toy):
 def test_a_name_or_ctrl_sel_is_registered_once():
     lqr = REGISTRY["lqr"]
     with pytest.raises(ValueError, match="registered already"):
-        register(ControllerSpec("lqr", 50, "lqr", lqr.build, "again"))
+        register(ControllerSpec("lqr", 50, lqr.section, lqr.build, "again"))
     with pytest.raises(ValueError, match="CTRL_SEL 2 is 'lqr'"):
-        register(ControllerSpec("lqr-again", 2, "lqr", lqr.build, "again"))
+        register(ControllerSpec("lqr-again", 2, lqr.section, lqr.build, "again"))
 
 
 def test_an_unknown_controller_is_named_with_the_choices():
