@@ -42,6 +42,14 @@ class IntegralAction:
         self.acceleration_m_s2 = (0.0, 0.0, 0.0)
         self._t_prev: float | None = None
 
+    def carry_state_from(self, old) -> None:
+        """Continue ``old``'s integral and its time base (a controller swapped in between
+        ticks, with new gains or rates): the next update integrates from ``old``'s last
+        tick, so the swap is bumpless. Nothing to carry from a controller without one."""
+        if isinstance(old, IntegralAction):
+            self.acceleration_m_s2 = old.acceleration_m_s2
+            self._t_prev = old._t_prev
+
     def update(self, t_s: float, state: VehicleState, reference: Reference) -> Wrench:
         # Each attribute is read once, into a local: __getattr__ above makes every attribute
         # read on this class a generic lookup (CPython 3.11 cannot specialise it), several

@@ -31,6 +31,13 @@ class MotorLagCompensator:
         w1, w2, w3, w4 = rotor_speed_rad_s or (self._hover,) * 4
         self._w_hat = (w1, w2, w3, w4)
 
+    def carry_state_from(self, old: MotorLagCompensator) -> None:
+        """Continue ``old``'s estimate of the rotor speeds (a pipeline swapped in between
+        ticks: the rotors do not restart). Only from a model of the same discrete motor (the
+        same decay per tick): an estimate at another tick rate is not this model's state."""
+        if type(old) is type(self) and old._decay == self._decay:
+            self._w_hat = tuple(old._w_hat)
+
     def update(self, desired: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
         if not self.enabled:
             return desired

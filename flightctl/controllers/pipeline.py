@@ -35,6 +35,16 @@ class ControlPipeline:
         self.controller.reset()
         self.lag.reset()
 
+    def carry_state_from(self, old: ControlPipeline) -> None:
+        """Take over from ``old`` without a bump (a pipeline built with new parameters and
+        swapped in between ticks): the motor-lag estimate, the last wrench, and what the
+        controller carries across a swap (``carry_state_from`` of its own: the integral)."""
+        self.lag.carry_state_from(old.lag)
+        self.last_wrench = old.last_wrench
+        hook = getattr(self.controller, "carry_state_from", None)
+        if hook is not None:
+            hook(old.controller)
+
     def new_setpoint(self) -> None:
         """Tell a controller with a decimated outer loop that its reference just changed."""
         hook = getattr(self.controller, "new_setpoint", None)

@@ -479,13 +479,8 @@ class ParameterService:
 
     @staticmethod
     def _carry_over(old, new):
-        """Bumpless swap: keep the motor-lag model state and the integral of ``old``."""
-        if type(old.lag) is type(new.lag) and old.lag._decay == new.lag._decay:
-            new.lag._w_hat = list(old.lag._w_hat)
-        new.last_wrench = old.last_wrench
-        if hasattr(old.controller, "acceleration_m_s2") and "acceleration_m_s2" in vars(new.controller):
-            new.controller.acceleration_m_s2 = old.controller.acceleration_m_s2
-            new.controller._t_prev = old.controller._t_prev
+        """Bumpless swap: ``new`` continues the motor-lag model state and the integral of ``old``."""
+        new.carry_state_from(old)
         return new
 
     def _apply_rates(self, params: FlightParams) -> None:
