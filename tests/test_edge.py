@@ -128,32 +128,44 @@ def test_attitude_target_decoding():
 
 def _odometry_state(x, y, z, q, v_frd, rates_frd):
     """edge.odometry_state (compiled) as a VehicleState, ValueError where it refuses."""
-    import numpy as np
+    return edge.state_from_odometry(x, y, z, q, v_frd, rates_frd)
 
-    out = np.zeros(14)
-    if not edge.odometry_state(x, y, z, *q, *v_frd, *rates_frd, out):
-        raise ValueError("cannot normalise a zero or non-finite quaternion")
-    return edge.vehicle_state(out)
+
+def _composed(x, y, z, q, v_frd, rates_frd):
+    """What odometry_state computes, as flightctl.core.frames composes it: the definition
+    the written-out kernel is checked against."""
+    from flightctl.core.frames import attitude_enu_from_ned, body_vector, world_vector
+    from flightctl.core.rotation import quat_normalize, rotate
+    from flightctl.core.types import VehicleState
+
+    q_ned = quat_normalize((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+    return VehicleState(world_vector((x, y, z)), world_vector(rotate(q_ned, v_frd)), attitude_enu_from_ned(q_ned),
+                        body_vector(rates_frd))
 
 
 def test_the_compiled_odometry_state_is_the_composition_to_the_bit():
-    """edge.odometry_state (the daemon's every sensor step, compiled) against
-    state_from_odometry (the frame changes of flightctl.core.frames composed), on random
-    un-normalised quaternions of both signs; a zero or NaN quaternion is refused alike."""
+    """edge.odometry_state (the daemon's every sensor step, compiled) against its own
+    interpreted form (``py_func``, the one source) and against the frame changes of
+    flightctl.core.frames composed, on random un-normalised quaternions of both signs; a
+    zero or NaN quaternion is refused alike."""
     import random
 
-    from flightctl.service.edge import state_from_odometry
+    import numpy as np
 
     rng = random.Random(3)
+    out, out_py = np.zeros(14), np.zeros(14)
     for _ in range(2000):
         q = [rng.uniform(-1.0, 1.0) for _ in range(4)]
         args = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-5, 5), q,
                 tuple(rng.uniform(-3, 3) for _ in range(3)), tuple(rng.uniform(-9, 9) for _ in range(3)))
-        assert _odometry_state(*args) == state_from_odometry(*args)
+        assert _odometry_state(*args) == _composed(*args)
+        flat = (*args[:3], *q, *args[4], *args[5])
+        assert edge.odometry_state(*flat, out) and edge.odometry_state.py_func(*flat, out_py)
+        assert out.tolist() == out_py.tolist()
     for bad in ([0.0] * 4, [math.nan, 0.0, 0.0, 1.0]):
-        for f in (state_from_odometry, _odometry_state):
-            with pytest.raises(ValueError, match="quaternion"):
-                f(0.0, 0.0, 0.0, bad, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        with pytest.raises(ValueError, match="quaternion"):
+            _odometry_state(0.0, 0.0, 0.0, bad, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        assert not edge.odometry_state.py_func(0.0, 0.0, 0.0, *bad, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, out_py)
 
 
 def _sim_step_bytes(seq: int, rng, q=None, state_due: bool = False) -> bytes:

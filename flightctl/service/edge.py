@@ -22,7 +22,7 @@ from flightctl.core.frames import (
     yaw_enu_from_ned,
 )
 from flightctl.core.jit import kernel
-from flightctl.core.rotation import Quat, Vec3, quat_normalize, quat_to_euler, rotate
+from flightctl.core.rotation import Quat, Vec3, quat_normalize, quat_to_euler
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
 IGNORE_POSITION = 0b111
@@ -43,28 +43,17 @@ class SetpointError(ValueError):
     """A setpoint the vehicle refuses; the text goes out as STATUSTEXT."""
 
 
-def state_from_odometry(x: float, y: float, z: float, q: tuple[float, ...], v_frd: Vec3, rates_frd: Vec3) -> VehicleState:
-    """VehicleState (ENU/FLU) from ODOMETRY in LOCAL_NED with body-FRD velocity and rates."""
-    q_ned = quat_normalize((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
-    v_ned = rotate(q_ned, v_frd)
-    return VehicleState(
-        world_vector((x, y, z)),
-        world_vector(v_ned),
-        attitude_enu_from_ned(q_ned),
-        body_vector(rates_frd),
-    )
-
-
 @kernel("boolean(" + ", ".join(["float64"] * 13) + ", float64[::1])")
 def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
-    """:func:`state_from_odometry` written out and compiled, for the daemon's every sensor
-    step: ODOMETRY's LOCAL_NED position, quaternion, body-FRD velocity and rates in; position,
-    velocity, attitude (ENU/FLU) and body rates (FLU) out, as ``out[1:14]``. The
-    normalisation, ``R(q) v`` and the frame change (a fixed signed permutation of the
-    quaternion's components, :func:`~flightctl.core.frames.swap_attitude`) operation for
-    operation, so the result is the composition's to the bit (tests/test_edge.py). False,
-    writing nothing, for a zero or NaN quaternion (whose norm is not > 0); an infinite
-    component gives a NaN attitude, as the composition does."""
+    """ODOMETRY's LOCAL_NED position, quaternion, body-FRD velocity and rates in; position,
+    velocity, attitude (ENU/FLU) and body rates (FLU) out, as ``out[1:14]``
+    (:func:`vehicle_state` reads them). Compiled for the daemon's every sensor step
+    (:func:`sim_step_state`); :func:`state_from_odometry` is the same function for callers
+    with a message in hand. The quaternion is normalised, the velocity turned into the world
+    (``R(q) v``), and the frames changed as :mod:`flightctl.core.frames` changes them (the
+    attitude by a fixed signed permutation of its components,
+    :func:`~flightctl.core.frames.swap_attitude`). False, writing nothing, for a zero or NaN
+    quaternion (whose norm is not > 0); an infinite component gives a NaN attitude."""
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if not n > 0.0:
         return False
@@ -78,6 +67,18 @@ def odometry_state(x, y, z, qw, qx, qy, qz, vx, vy, vz, p, q, r, out):
     out[1], out[2], out[3], out[4], out[5], out[6] = y, x, -z, v_e, v_n, -v_d
     out[7], out[8], out[9], out[10], out[11], out[12], out[13] = ew, ex, ey, ez, p, -q, -r
     return True
+
+
+def state_from_odometry(x: float, y: float, z: float, q, v_frd: Vec3, rates_frd: Vec3,
+                        out: np.ndarray | None = None) -> VehicleState:
+    """VehicleState (ENU/FLU) from ODOMETRY in LOCAL_NED with body-FRD velocity and rates:
+    :func:`odometry_state` (into ``out``, 14 floats, if given). Raises ValueError for a zero
+    or non-finite quaternion, taking nothing of it."""
+    out = np.zeros(14) if out is None else out
+    (vx, vy, vz), (p, q_, r) = v_frd, rates_frd
+    if not odometry_state(x, y, z, q[0], q[1], q[2], q[3], vx, vy, vz, p, q_, r, out):
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return vehicle_state(out)
 
 
 # ODOMETRY's fields the state needs, by their index among its declared values (time_usec, then
