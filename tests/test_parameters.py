@@ -322,18 +322,18 @@ def test_lqr_weights_are_recomputed_off_the_tick_and_swapped_whole(setup):
 
     async def run():
         d = Daemon(setup, ServeOptions(controller="lqr"))
-        d.links = [FakeLink()]
-        old = d.pipeline
+        d.links.append(FakeLink())
+        old = d.loop.pipeline
         old_k = old.controller.inner.gain_matrix.copy()
         msg = FakeLink.mav.param_set_encode(1, 1, b"LQR_Q_X", 8.0e-3, MAV_PARAM_TYPE_REAL32)
-        d.on_gcs_message(d.links[0], msg)
+        d.dispatcher.on_message(d.links[0], msg)
         assert sent[-1].get_type() == "PARAM_VALUE" and sent[-1].param_value == pytest.approx(8.0e-3)
-        assert d.pipeline is old  # not yet: the design runs off the tick
+        assert d.loop.pipeline is old  # not yet: the design runs off the tick
         await d.parameters.pending
         await asyncio.sleep(0)  # the done-callback runs in the loop, between ticks
-        assert d.pipeline is not old
+        assert d.loop.pipeline is not old
         assert (old.controller.inner.gain_matrix == old_k).all()
-        new_k = d.pipeline.controller.inner.gain_matrix
+        new_k = d.loop.pipeline.controller.inner.gain_matrix
         assert abs(new_k[:, 0]).max() > 1.5 * abs(old_k[:, 0]).max()  # heavier x weight: stiffer x gain
 
     asyncio.run(run())
@@ -353,14 +353,14 @@ def _in_process_daemon(setup, controller: str):
             self.sent.append(msg)
 
     d = Daemon(setup, ServeOptions(controller=controller))
-    d.links = [FakeLink()]
+    d.links.append(FakeLink())
     return d, d.links[0]
 
 
 def _set(d, link, name: str, value) -> float | int:
     spec = ParameterStore.spec(name)
     param_type = MAV_PARAM_TYPE_INT32 if spec.type == "INT32" else MAV_PARAM_TYPE_REAL32
-    d.on_gcs_message(link, link.mav.param_set_encode(1, 1, name.encode(), encode_value(spec, value), param_type))
+    d.dispatcher.on_message(link, link.mav.param_set_encode(1, 1, name.encode(), encode_value(spec, value), param_type))
     return param_value(link.sent[-1])
 
 
@@ -376,15 +376,15 @@ def test_a_failed_off_tick_design_leaves_rates_setup_and_other_sets_alone(setup)
         assert _set(d, link, "RATE_POS_HZ", 25) == 25
         await d.parameters.pending
         await asyncio.sleep(0)
-        old_pipeline = d.pipeline
+        old_pipeline = d.loop.pipeline
         assert _set(d, link, "RATE_ATT_HZ", 125) == 125  # echoed at once; the design runs off the tick
         assert _set(d, link, "COM_OF_LOSS_T", 2.5) == 2.5  # meanwhile
         await asyncio.wait([d.parameters.pending])
         await asyncio.sleep(0)
         assert param_value(link.sent[-1]) == 500 and param_name(link.sent[-1]) == "RATE_ATT_HZ"  # the refusal's echo
-        assert d._attitude_hz == 500 and d.setup.params.rates.attitude_hz == 500
-        assert d.attitude_stats.period_s == pytest.approx(0.002)
-        assert d.pipeline is old_pipeline
+        assert d.loop.attitude_hz == 500 and d.parameters.setup.params.rates.attitude_hz == 500
+        assert d.loop.attitude_stats.period_s == pytest.approx(0.002)
+        assert d.loop.pipeline is old_pipeline
         assert d.parameters.store.values[ParameterStore.index_of("RATE_ATT_HZ")] == 500
         assert d.parameters.store.values[ParameterStore.index_of("COM_OF_LOSS_T")] == 2.5
         assert d.commander.params.offboard_loss_timeout_s == 2.5
@@ -399,11 +399,11 @@ def test_lqr_weights_reach_the_mpc_fallback(setup):
 
     async def run():
         d, link = _in_process_daemon(setup, "mpc")
-        old_k = d.pipeline.controller.fallback.gain_matrix.copy()
+        old_k = d.loop.pipeline.controller.fallback.gain_matrix.copy()
         assert _set(d, link, "LQR_Q_X", 8.0e-3) == pytest.approx(8.0e-3)
         await d.parameters.pending
         await asyncio.sleep(0)
-        new_k = d.pipeline.controller.fallback.gain_matrix
+        new_k = d.loop.pipeline.controller.fallback.gain_matrix
         assert abs(new_k[:, 0]).max() > 1.5 * abs(old_k[:, 0]).max()
 
     asyncio.run(run())

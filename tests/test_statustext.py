@@ -30,8 +30,8 @@ def daemon():
 
 def said(daemon, text: str) -> list:
     link = FakeLink()
-    daemon.links = [link]
-    daemon.statustext(4, text)
+    daemon.links[:] = [link]
+    daemon.telemetry.statustext(4, text)
     return link.sent
 
 

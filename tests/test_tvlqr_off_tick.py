@@ -156,7 +156,7 @@ def test_real_time_designs_in_the_executor_one_at_a_time_and_stores_between_tick
 
     async def run():
         d = _daemon(lockstep=False)
-        designer = d.pipeline.designer
+        designer = d.loop.pipeline.designer
         designer.defer_held_designs = True
         for deg in (3.0, 6.0):
             designer.update(0.0, LEVEL, tilted(deg))
@@ -166,12 +166,12 @@ def test_real_time_designs_in_the_executor_one_at_a_time_and_stores_between_tick
         design, store = designer.design_held, designer.store_held
         designer.design_held = lambda cell: (design_threads.append(threading.get_ident()), design(cell))[1]
         designer.store_held = lambda cell, gains: (store_threads.append(threading.get_ident()), store(cell, gains))[1]
-        d._design_off_tick(designer)
-        d._design_off_tick(designer)  # the next tick: the first design is still in flight
+        d.loop.design_off_tick(designer)
+        d.loop.design_off_tick(designer)  # the next tick: the first design is still in flight
         assert store_threads == [] and len(designer.pending_designs()) == 2
         for _ in range(200):
             await asyncio.sleep(0.005)
-            d._design_off_tick(designer)
+            d.loop.design_off_tick(designer)
             if not designer.pending_designs():
                 break
         assert designer.pending_designs() == () and designer.held_designs == 2
@@ -186,30 +186,30 @@ def test_lockstep_designs_right_after_the_tick_and_a_new_pipeline_is_deferred_be
     (vehicle time stands still), so the next tick flies the designed gain; a pipeline swapped
     in (a parameter set) defers its designs from its first tick on."""
     d = _daemon(lockstep=True)
-    pipeline = d.pipeline
+    pipeline = d.loop.pipeline
     order = []
 
     class Writer:
         def write(self, data):
             order.append("actuators")
 
-    d._sim_writer = Writer()
+    d.sim.writer = Writer()
     original = pipeline.designer.design_held
     pipeline.designer.design_held = lambda cell: (order.append("design"), original(cell))[1]
     state = VehicleState((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     d.commander.target = lambda now_s: tilted(4.0)  # armed, flying a tilted setpoint
-    d.on_sim_step(1_000_000, state)
+    d.loop.on_sim_step(1_000_000, state)
     assert pipeline.designer.defer_held_designs
     assert order == ["actuators", "design"] and pipeline.designer.held_designs == 1
-    d.on_sim_step(1_002_000, state)
+    d.loop.on_sim_step(1_002_000, state)
     assert order == ["actuators", "design", "actuators"]  # the next tick: designed already
     # a new pipeline (as a parameter set commits it, between ticks): deferred before its first tick
-    d.pipeline = build_pipeline("tvlqr", AF, SETUP.params)
-    designer = d.pipeline.designer
+    d.loop.use_pipelines(build_pipeline("tvlqr", AF, SETUP.params), build_pipeline("pd", AF, SETUP.params))
+    designer = d.loop.pipeline.designer
     assert not designer.defer_held_designs
     swapped = designer.design_held
     designer.design_held = lambda cell: (order.append("design"), swapped(cell))[1]
-    d.on_sim_step(1_004_000, state)
+    d.loop.on_sim_step(1_004_000, state)
     assert designer.defer_held_designs and designer.held_designs == 1
     assert order[3:] == ["actuators", "design"]  # its first tick did not design: the design came after it
 

@@ -10,19 +10,8 @@
   touching anything else; :meth:`ParameterStore.flight_params` and
   :meth:`ParameterStore.service_params` turn the values back into new (frozen) parameter
   dataclasses with :func:`dataclasses.replace`.
-* :class:`ParameterService` answers PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by name or
-  index) and PARAM_SET for the daemon, and applies accepted changes.
-
-Applying a change, never mid-tick: the service runs inside ``Daemon.on_gcs_message``, in the
-asyncio loop, which only runs between control ticks (lockstep ticks run in the simulator
-frame handler, real-time ticks are handed to the same loop). Commander parameters replace
-``commander.params`` whole. Flight parameters build a whole new pipeline with
-:func:`flightctl.controllers.pipeline.build_pipeline` and swap ``daemon.pipeline`` in one assignment; the
-motor-lag model state and the integral are carried over so the swap is bumpless. For the
-LQR the build solves the Riccati equation (a few ms), so it runs in the loop's default
-executor (off the tick) and the finished pipeline is swapped in by a done-callback that runs
-in the loop thread, again between ticks; a generation counter drops a build that a newer one
-has overtaken. The PD attitude fallback (attitude setpoints) is rebuilt alongside.
+* The protocol itself (PARAM_REQUEST_LIST, PARAM_REQUEST_READ, PARAM_SET, and applying
+  accepted changes) is :mod:`flightctl.service.param_protocol`.
 
 Encoding: INT32 values travel bytewise in the float's 4 bytes (PX4's
 MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE; MAVProxy decodes it that way for autopilot
@@ -34,8 +23,6 @@ as PX4 does: an echo under a name that does not exist would make a ground statio
 
 from __future__ import annotations
 
-import asyncio
-import gc
 import math
 import struct
 from dataclasses import dataclass, replace
@@ -43,7 +30,7 @@ from typing import TYPE_CHECKING
 
 from flightctl.controllers.registry import REGISTRY, by_ctrl_sel
 from flightctl.params import FlightParams, Rates
-from flightctl.service.commander import SEVERITY_INFO, SEVERITY_WARNING, ServiceParams
+from flightctl.service.commander import ServiceParams
 
 if TYPE_CHECKING:
     from flightctl.params import Setup
@@ -322,178 +309,3 @@ class ParameterStore:
 
 
 assert all(len(s.name16) <= 16 for s in PARAMETERS) and len(_BY_NAME) == len(PARAMETERS)
-
-
-# -- MAVLink plumbing -------------------------------------------------------------------------------
-
-PARAM_REQUEST_READ, PARAM_REQUEST_LIST, PARAM_SET = 20, 21, 23
-PARAM_MESSAGE_IDS = frozenset({PARAM_REQUEST_READ, PARAM_REQUEST_LIST, PARAM_SET})
-
-
-def _param_id(raw) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("utf-8", "replace")
-    return raw.split("\x00", 1)[0].strip()
-
-
-class ParameterService:
-    """The parameter protocol for one :class:`~flightctl.service.daemon.Daemon`."""
-
-    def __init__(self, daemon) -> None:
-        self.daemon = daemon
-        self.store = ParameterStore(daemon.setup, daemon.commander.params, daemon.options.controller)
-        self.generation = 0  # pipeline builds started; only the newest may swap in
-        self.pending: asyncio.Future | None = None
-
-    # -- messages ------------------------------------------------------------------------------------
-
-    def handle(self, link, msg) -> bool:
-        """Answer a parameter message; False if ``msg`` is not one."""
-        mid = msg.get_msgId()
-        if mid not in PARAM_MESSAGE_IDS:
-            return False
-        if not self.daemon._for_us(msg):
-            return True
-        if mid == PARAM_REQUEST_LIST:
-            link.send_many(self.value_message(link, index) for index in range(len(PARAMETERS)))
-        elif mid == PARAM_REQUEST_READ:
-            if msg.param_index >= 0:
-                if msg.param_index < len(PARAMETERS):
-                    self.send_value(link, msg.param_index)
-                else:
-                    self.daemon.statustext(SEVERITY_WARNING, f"no parameter index {msg.param_index}", link=link)
-            else:
-                name = _param_id(msg.param_id)
-                index = self.store.index_of(name)
-                if index is None:
-                    self.daemon.statustext(SEVERITY_WARNING, f"unknown parameter {name}", link=link)
-                else:
-                    self.send_value(link, index)
-        else:
-            self.on_set(link, _param_id(msg.param_id), msg.param_value, msg.param_type)
-        return True
-
-    def send_value(self, link, index: int) -> None:
-        link.send(self.value_message(link, index))
-
-    def value_message(self, link, index: int):
-        spec = PARAMETERS[index]
-        return link.mav.param_value_encode(
-            spec.name16.encode("ascii"), encode_value(spec, self.store.values[index]),
-            TYPE_CODES[spec.type], len(PARAMETERS), index,
-        )
-
-    def on_set(self, link, name: str, raw: float, param_type: int) -> None:
-        index = self.store.index_of(name)
-        if index is None:
-            self.daemon.statustext(SEVERITY_WARNING, f"unknown parameter {name}", link=link)
-            return
-        type_name = {v: k for k, v in TYPE_CODES.items()}.get(param_type, f"type {param_type}")
-        old_values = list(self.store.values)
-        accepted, reason = self.store.set(name, decode_value(param_type, raw), self.daemon.commander.armed, type_name)
-        if accepted and name == "RATE_ATT_HZ":  # lockstep: it must also tick on the simulator's sensor steps
-            reason = self.daemon.loop_rate_problem(self.store.values[index])
-            if reason:
-                accepted, self.store.values[index] = False, old_values[index]
-        if accepted and name == "CTRL_SEL" and not self.daemon.options.lockstep:
-            reason = LOCKSTEP_ONLY.get(self.store.controller)
-            if reason:
-                accepted, self.store.values[index] = False, old_values[index]
-        if accepted and self.store.values != old_values:
-            reason = self.apply(PARAMETERS[index], old_values[index])
-            if reason:
-                self.store.values[index] = old_values[index]
-        if reason:
-            self.daemon.statustext(SEVERITY_WARNING, f"param refused: {reason}", link=link)
-        self.send_value(link, index)
-
-    # -- applying ------------------------------------------------------------------------------------
-
-    def apply(self, spec: ParamSpec, old_value) -> str | None:
-        """Make the stored values take effect (between ticks); a reason if that failed.
-
-        A design built off the tick (DESIGNED_OFF_TICK) commits nothing until it has built:
-        if it fails, only this parameter goes back to ``old_value``, and the loop rates, the
-        setup and the pipelines stay as they were."""
-        d = self.daemon
-        if spec.yaml_key.startswith("service."):
-            d.commander.params = self.store.service_params()
-            return None
-        if spec.yaml_key.startswith("lqr.") and self.store.controller not in LQR_USERS:
-            return None  # only these pipelines use them; one is built when CTRL_SEL selects it
-        params = self.store.flight_params()
-        controller = self.store.controller
-        rates_changed = spec.yaml_key.startswith("rates_hz.")
-        from flightctl.controllers.pipeline import build_pipeline
-
-        try:
-            fallback = build_pipeline("pd", d.airframe, params)
-            if controller not in DESIGNED_OFF_TICK:
-                pipeline = build_pipeline(controller, d.airframe, params)
-        except Exception as exc:  # noqa: BLE001 - a design that does not build is refused
-            return f"{spec.name16}: {exc}"
-        self.generation += 1
-
-        def commit(new_pipeline) -> None:
-            d.setup = replace(d.setup, params=params)
-            d.attitude_fallback = self._carry_over(d.attitude_fallback, fallback)
-            if rates_changed:
-                self._apply_rates(params)
-            d.pipeline = self._carry_over(d.pipeline, new_pipeline)
-            d.options.controller = controller
-            # What the new design built (and any solver it imported) joins the start-up heap
-            # out of the collector's reach (flightctl.mavlink.eventloop.freeze_startup_heap); no
-            # collection here, on the loop's thread.
-            gc.freeze()
-
-        if controller not in DESIGNED_OFF_TICK:
-            commit(pipeline)
-            return None
-        self._build_off_tick(controller, params, spec, old_value, commit)
-        return None
-
-    def _build_off_tick(self, controller: str, params: FlightParams, spec: ParamSpec, old_value, commit) -> None:
-        from flightctl.controllers.pipeline import build_pipeline
-
-        d = self.daemon
-        generation = self.generation
-        loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(None, build_pipeline, controller, d.airframe, params)
-
-        def done(fut: asyncio.Future) -> None:  # in the loop thread, between ticks
-            if generation != self.generation:
-                return  # a newer build overtook this one
-            exc = fut.exception()
-            index = PARAMETERS.index(spec)
-            if exc is not None:
-                self.store.values[index] = old_value  # sets made meanwhile stay
-                d.statustext(SEVERITY_WARNING, f"param refused: {spec.name16}: {controller} design failed: {exc}")
-                for link in d.links:
-                    self.send_value(link, index)
-                return
-            commit(fut.result())
-            d.statustext(SEVERITY_INFO, f"{controller} gains recomputed" if controller == "lqr" else f"{controller} ready")
-
-        future.add_done_callback(done)
-        self.pending = future
-
-    @staticmethod
-    def _carry_over(old, new):
-        """Bumpless swap: ``new`` continues the motor-lag model state and the integral of ``old``."""
-        new.carry_state_from(old)
-        return new
-
-    def _apply_rates(self, params: FlightParams) -> None:
-        """New loop rates (disarmed only): the lockstep tick grid, the loop statistics and, in
-        real time, the ticker."""
-        from flightctl.service.timing import LoopStats, PreciseTicker
-
-        d = self.daemon
-        d._attitude_hz = params.rates.attitude_hz  # the grid of the vehicle clock the lockstep loop ticks on
-        d.check_loop_rate()
-        d.attitude_stats = LoopStats("attitude", 1.0 / params.rates.attitude_hz)
-        if d._ticker is not None:
-            d._ticker.stop()
-            d._ticker = PreciseTicker(params.rates.attitude_hz, asyncio.get_running_loop(), d.on_realtime_tick,
-                                      d.attitude_stats)
-            d._ticker.start()

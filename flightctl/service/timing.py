@@ -22,6 +22,7 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -269,3 +270,23 @@ class PreciseTicker:
             except RuntimeError:  # the loop closed
                 return
             k += 1
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for the calling thread (and the threads it starts after).
+
+    What bounds the real-time loop's lateness tail on a shared machine is the scheduler, not
+    the tick: with both cores loaded, the daemon's loop measured p99 1.2 ms and 1.5 % missed
+    at the normal priority, and p99 34 us with none missed at SCHED_FIFO 10
+    (``benchmarks/bench_realtime.py``, load 4-5). The kernel's real-time
+    throttling (95 % of each second by default) still bounds what a runaway loop can take.
+    The log writer sets itself SCHED_IDLE, as before. Returns False (and says so) if the
+    system refuses."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        print(f"flightctl: --rt-priority {priority} refused ({exc}); running at the normal priority",
+              file=sys.stderr, flush=True)
+        return False
+    print(f"flightctl: real-time loop at SCHED_FIFO priority {priority}", flush=True)
+    return True
