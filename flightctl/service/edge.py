@@ -132,7 +132,7 @@ def vehicle_state(out: np.ndarray) -> VehicleState:
 
 #: The simulator's messages the daemon does not read (HIL_SENSOR, HIL_STATE_QUATERNION):
 #: skipped undecoded (decoding costs ~10 us), as a table by message id for sim_step_state.
-SIM_IGNORED_IDS = frozenset({107, 115})
+SIM_IGNORED_IDS = frozenset({wire.HIL_SENSOR.msgid, wire.HIL_STATE_QUATERNION.msgid})
 SIM_SKIP_TABLE = np.array([i in SIM_IGNORED_IDS for i in range(max(SIM_IGNORED_IDS) + 1)], dtype=np.bool_)
 
 
