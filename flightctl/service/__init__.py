@@ -1,1 +1,3 @@
-"""The MAVLink offboard service: commander (pure logic), MAVLink edge and asyncio daemon."""
+"""The MAVLink offboard service: the commander (pure logic), the MAVLink edge, and the daemon's
+parts (clock, control loop, simulator link, UDP links and dispatch, telemetry, parameter
+protocol, FTP), wired by ``daemon.py``."""
