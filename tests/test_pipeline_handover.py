@@ -26,7 +26,8 @@ TICKS_BEFORE, TICKS_AFTER = 60, 40
 def _state(k: int) -> VehicleState:
     """A vehicle 12-20 cm below and beside the reference (inside the integral's engage
     error) and drifting, so the integral and the lag compensator both have work to do."""
-    return VehicleState((0.02 + 1e-4 * k, -0.01, 0.8 + 1e-3 * k), (0.0, 0.0, 0.05), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    return VehicleState((0.02 + 1e-4 * k, -0.01, 0.8 + 1e-3 * k), (0.0, 0.0, 0.05), (1.0, 0.0, 0.0, 0.0),
+                        (0.0, 0.0, 0.0))
 
 
 def _fly(pipeline, ticks: range) -> list[tuple[float, ...]]:

@@ -129,7 +129,8 @@ class ControlLoop:
         """The loops' timing for NAMED_VALUE_FLOAT: attitude lateness p99 (us), misses, compute
         p99 (us); the position loop's period, lateness and misses where it runs on its own."""
         st = self.attitude_stats.summary()
-        values = (("att_late99", st["lateness_p99_us"]), ("att_miss", st["misses"]), ("att_cpu99", st["compute_p99_us"]))
+        values = (("att_late99", st["lateness_p99_us"]), ("att_miss", st["misses"]),
+                  ("att_cpu99", st["compute_p99_us"]))
         if self.pipeline.outer_divider is not None and self.position_stats.ticks:
             pos = self.position_stats.summary()
             values += (("pos_period", pos["period_mean_us"]), ("pos_late99", pos["lateness_p99_us"]),
@@ -186,7 +187,8 @@ class ControlLoop:
         # must hand it over within the ticker's spin lead (0.2 ms), not CPython's 5 ms.
         sys.setswitchinterval(0.00005)
         if rt_priority:
-            set_realtime_priority(rt_priority)  # the loop's thread, which the timerfd wakes; threads started later inherit it
+            # the loop's thread, which the timerfd wakes; threads started later inherit it
+            set_realtime_priority(rt_priority)
         self._start_ticker(1.0 / self.attitude_stats.period_s)
 
     def _start_ticker(self, rate_hz: float) -> None:

@@ -76,7 +76,8 @@ class Dispatcher:
             result = t.set_message_interval(link, params[0], params[1])
             reason = None if result == ACCEPTED else f"message interval refused for id {params[0]}"
         elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            result = ACCEPTED if t.send_message(int(params[0]) if math.isfinite(params[0]) else -1, link) else UNSUPPORTED
+            mid = int(params[0]) if math.isfinite(params[0]) else -1
+            result = ACCEPTED if t.send_message(mid, link) else UNSUPPORTED
             reason = None if result == ACCEPTED else f"cannot send message id {params[0]}"
         else:
             result, reason = self.commander.command(int(command), params)

@@ -189,7 +189,8 @@ class ParameterService:
                     self.send_value(link, index)
                 return
             commit(fut.result())
-            t.statustext(SEVERITY_INFO, f"{controller} gains recomputed" if controller == "lqr" else f"{controller} ready")
+            t.statustext(SEVERITY_INFO,
+                         f"{controller} gains recomputed" if controller == "lqr" else f"{controller} ready")
 
         future.add_done_callback(done)
         self.pending = future

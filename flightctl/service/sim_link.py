@@ -71,8 +71,8 @@ class SimLink(asyncio.Protocol):
 class SimulatorLink:
     """Connects to the simulator and keeps connecting; reads its steps; answers them."""
 
-    def __init__(self, host: str, port: int, timeout_s: float, lockstep: bool, physics_hz: float,
-                 clock: VehicleClock, commander: Commander, loop, telemetry: Telemetry, stopping: asyncio.Event) -> None:
+    def __init__(self, host: str, port: int, timeout_s: float, lockstep: bool, physics_hz: float, clock: VehicleClock,
+                 commander: Commander, loop, telemetry: Telemetry, stopping: asyncio.Event) -> None:
         self.host, self.port, self.timeout_s = host, port, timeout_s  # timeout: wall s of silence = lost
         self.lockstep = lockstep
         self.step_s = 1.0 / physics_hz  # a reconnected simulator's first step comes one step on

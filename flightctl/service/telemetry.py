@@ -293,4 +293,5 @@ class Telemetry:
             status = mavlink.MAV_STATE_CRITICAL
         else:
             status = mavlink.MAV_STATE_ACTIVE
-        return m.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, c.mode.custom_mode, status)
+        return m.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, c.mode.custom_mode,
+                                  status)
