@@ -12,17 +12,13 @@ drops a request made within 2 s of the previous one (MAVProxy then re-requests o
 
 from __future__ import annotations
 
-import os
 import statistics
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+from _mavproxy import start_mavproxy
 
-from mavproxy_console import start_mavproxy  # noqa: E402
-
-from flightctl.launch import Ports, start_processes  # noqa: E402
-from flightctl.service.parameters import PARAMETERS  # noqa: E402
+from flightctl.launch import Ports, start_processes
+from flightctl.service.parameters import PARAMETERS
 
 FETCHES = 5
 FETCH_SPACING_S = 2.5  # > pymavlink's 2 s param_fetch_all throttle

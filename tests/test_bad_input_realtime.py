@@ -12,7 +12,7 @@ import time
 
 from flightctl.client import NAN, Client
 from flightctl.launch import Ports, start_processes
-from tests.test_service import take_off
+from tests.helpers.service import take_off
 
 LOOP_LINE = re.compile(r"attitude loop: (\d+) ticks, (\d+) missed")
 

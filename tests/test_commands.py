@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flightctl.client import NAN
 from flightctl.launch import start_stack
-from tests.test_service import ARM, HOLD, SET_MODE, TAKEOFF_CMD, take_off
+from tests.helpers.service import ARM, HOLD, SET_MODE, TAKEOFF_CMD, take_off
 
 NO_LOG = ("--no-log",)  # these tests read the wire only (but one): no log writer taking the other core
 

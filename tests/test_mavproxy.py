@@ -11,7 +11,7 @@ import os
 import subprocess
 
 import pytest
-from mavproxy_console import MAVPROXY, start_mavproxy
+from tests.helpers.mavproxy import MAVPROXY, start_mavproxy
 
 from flightctl.launch import Ports, start_processes
 

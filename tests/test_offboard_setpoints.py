@@ -9,7 +9,7 @@ import math
 import pytest
 
 from flightctl.launch import start_stack
-from tests.test_service import SET_MODE, take_off
+from tests.helpers.service import SET_MODE, take_off
 
 HOVER_THRUST = 0.30 / 0.575  # weight / max collective thrust (normalised), as tests/test_service.py
 IGNORE_POSITION, IGNORE_VELOCITY, IGNORE_ACCELERATION = 0b111, 0b111 << 3, 0b111 << 6

@@ -11,7 +11,7 @@ import subprocess
 import time
 
 import pytest
-from mavproxy_console import MAVPROXY, start_mavproxy
+from tests.helpers.mavproxy import MAVPROXY, start_mavproxy
 
 from flightctl.client import param_name, param_value
 from flightctl.params import load_setup

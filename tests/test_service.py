@@ -19,13 +19,10 @@ from flightctl.client import NAN, Client, param_value
 from flightctl.params import load_setup
 from flightctl.launch import Ports, start_processes, start_stack
 
+from tests.helpers.service import ARM, HOLD, LAND, LAND_CMD, OFFBOARD, SET_MODE, TAKEOFF_CMD, take_off, wait_armed
+
 os.environ.setdefault("MAVLINK20", "1")
 
-HOLD = (4 << 16) | (3 << 24)
-OFFBOARD = 6 << 16
-LAND = (4 << 16) | (6 << 24)
-TAKEOFF = (4 << 16) | (2 << 24)
-ARM, TAKEOFF_CMD, LAND_CMD, SET_MODE = 400, 22, 21, 176
 POSITION_TOL_M = 0.05  # a held setpoint settles to mm; 5 cm leaves room for the approach
 
 
@@ -34,17 +31,6 @@ def stack():
     s = start_stack()
     yield s
     s.stop()
-
-
-def wait_armed(client, armed: bool, timeout_s: float = 10.0):
-    return client.wait("HEARTBEAT", timeout_s, lambda m: bool(m.base_mode & 128) == armed and m.get_srcSystem() == 1)
-
-
-def take_off(api, height_m: float = 1.0) -> None:
-    assert api.command(ARM, 1).result == 0
-    wait_armed(api, True)
-    assert api.command(TAKEOFF_CMD).result == 0  # all NaN: MIS_TAKEOFF_ALT
-    api.wait("LOCAL_POSITION_NED", 30.0, lambda m: abs(m.z + height_m) < 0.02 and abs(m.vz) < 0.05)
 
 
 def test_heartbeat_says_px4_quadrotor_in_hold(stack):

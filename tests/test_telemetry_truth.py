@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from flightctl.client import free_port
 from flightctl.launch import start_stack
 from flightctl.core.rotation import quat_to_euler, rotate
-from tests.test_service import SET_MODE, take_off
+from tests.helpers.service import SET_MODE, take_off
 
 
 class SimLinkTap:
