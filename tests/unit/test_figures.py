@@ -13,7 +13,7 @@ import pytest
 from flightctl import figures
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def make_result(controller="PD", trajectory="helix", n=2001, offset=0.05, seed=0):

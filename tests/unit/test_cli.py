@@ -17,7 +17,7 @@ from flightctl.cli import main
 from flightctl.params import DEFAULT_GAINS_PATH
 from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {
     "controller", "trajectory", "rmse_m", "max_err_m", "rmse_after_2s_m", "final_err_m",
