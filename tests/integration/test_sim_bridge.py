@@ -1,4 +1,5 @@
-"""sim_bridge: the sensor models in-process, and the simulator process over a real loopback socket.
+"""sim_bridge: the simulator process over a real loopback socket (the sensor models and the
+stream parser in-process: tests/unit/test_sim_bridge_sensors.py).
 
 The process tests start ``python -m sim_bridge`` and play a minimal PX4-style autopilot with
 pymavlink: a HEARTBEAT, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR received (free-run
@@ -20,13 +21,11 @@ import time
 os.environ["MAVLINK20"] = "1"
 
 import pytest  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sim_bridge import sensors  # noqa: E402
 from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH, load_airframe  # noqa: E402
-from sim_bridge.plant import PlantState  # noqa: E402
-from flightctl.core.rotation import quat_from_euler, quat_to_euler  # noqa: E402
-from flightctl.mavlink.framing import FrameReader  # noqa: E402
+from flightctl.core.rotation import quat_to_euler  # noqa: E402
+
+from tests.helpers.frames import GARBAGE, actuator_frame, crc_broken, mav_encoder, unknown_id_frame  # noqa: E402
 
 AF = load_airframe(DEFAULT_AIRFRAME_PATH)
 G = AF.gravity_m_s2
@@ -42,122 +41,6 @@ FLOAT32_TOL = 1e-5
 # bound and catches a wrong frame sign (a fall of 5 mm within 32 ms) or a lost step.
 HOVER_TOL_M = 1e-3
 NED_YAW_TOL_RAD = 1e-6  # float32 quaternion
-
-
-# -- in-process: sensor models ----------------------------------------------------------------------
-
-
-def _rest_state(position=(0.0, 0.0, 0.0), yaw_rad=0.0, velocity=(0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0)):
-    return PlantState(position, velocity, quat_from_euler(0.0, 0.0, yaw_rad), rates, (0.0,) * 4)
-
-
-def test_hil_sensor_at_rest_facing_east():
-    """Level, facing east (ENU yaw 0): the accelerometer reads -g on FRD z, the field's north
-    component lies along body right with a minus sign (right = south), down along body z."""
-    f = sensors.hil_sensor_fields(_rest_state(), (0.0, 0.0, G), home_alt_m=0.0)
-    assert (f.xacc, f.yacc, f.zacc) == (0.0, -0.0, -G)
-    assert f.xmag == pytest.approx(0.0, abs=1e-15)
-    assert f.ymag == pytest.approx(-0.21, abs=1e-15)
-    assert f.zmag == pytest.approx(0.42, abs=1e-15)
-    assert f.abs_pressure == 1013.25 and f.pressure_alt == 0.0 and f.temperature == 15.0
-    assert f.fields_updated == 0x1BFF and f.id == 0
-
-
-def test_barometer_matches_the_isa_table():
-    # ICAO standard atmosphere at 1000 m: 898.76 hPa, 8.50 degC (table values, 0.01 hPa printed)
-    pressure, alt, temp = sensors.barometer(1000.0)
-    assert pressure == pytest.approx(898.76, abs=0.02)
-    assert alt == 1000.0 and temp == pytest.approx(8.5, abs=1e-12)
-
-
-def test_gyro_and_body_velocity_are_frd():
-    """Facing north (ENU yaw 90 deg) and flying north-east: forward = north, right = east."""
-    state = _rest_state(position=(1.0, 2.0, 3.0), yaw_rad=math.pi / 2, velocity=(0.5, 2.0, 0.25),
-                        rates=(0.1, 0.2, 0.3))
-    odo = sensors.odometry_fields(state)
-    assert (odo.frame_id, odo.child_frame_id, odo.estimator_type, odo.quality) == (1, 12, 6, 100)
-    assert (odo.x, odo.y, odo.z) == (2.0, 1.0, -3.0)  # NED
-    assert (odo.vx, odo.vy, odo.vz) == pytest.approx((2.0, 0.5, -0.25), abs=1e-12)  # forward, right, down
-    assert (odo.rollspeed, odo.pitchspeed, odo.yawspeed) == (0.1, -0.2, -0.3)
-    assert math.isnan(odo.pose_covariance[0]) and math.isnan(odo.velocity_covariance[0])
-    _, _, yaw_ned = quat_to_euler(tuple(odo.q))
-    assert yaw_ned == pytest.approx(0.0, abs=1e-12)  # north
-    hs = sensors.hil_sensor_fields(state, (0.0, 0.0, G))
-    assert (hs.xgyro, hs.ygyro, hs.zgyro) == (0.1, -0.2, -0.3)
-
-
-def test_hil_state_quaternion_units_and_clamps():
-    home = sensors.Home(47.0, 8.0, 500.0)
-    state = _rest_state(position=(1000.0, 2000.0, 10.0), velocity=(400.0, -3.0, 1.0))
-    f = sensors.hil_state_quaternion_fields(state, (0.0, 0.0, G), home, wind_m_s=(0.0, 0.0, 1.0))
-    assert f.lat == round((47.0 + math.degrees(2000.0 / 6378137.0)) * 1e7)  # 2 km north
-    assert f.lon == round((8.0 + math.degrees(1000.0 / (6378137.0 * math.cos(math.radians(47.0))))) * 1e7)
-    assert f.alt == 510_000  # mm AMSL
-    assert (f.vx, f.vy, f.vz) == (-300, 32767, -100)  # north -3 m/s, east 400 m/s clamped, up 1 m/s
-    assert f.true_airspeed == f.ind_airspeed == 40001  # |(400, -3, 0)| m/s in cm/s
-    assert (f.xacc, f.yacc, f.zacc) == (0, 0, round(-G / 9.80665 * 1000.0))  # mG
-
-
-def test_sensor_noise_is_seeded_and_has_the_requested_spread():
-    a = sensors.SensorNoise(gyro_std_rad_s=0.01, accel_std_m_s2=0.2, seed=7)
-    b = sensors.SensorNoise(gyro_std_rad_s=0.01, accel_std_m_s2=0.2, seed=7)
-    samples = [a.accel((0.0, 0.0, 0.0))[0] for _ in range(4000)]
-    assert samples == [b.accel((0.0, 0.0, 0.0))[0] for _ in range(4000)]
-    std = math.sqrt(sum(x * x for x in samples) / len(samples))
-    assert std == pytest.approx(0.2, rel=0.05)  # 4000 samples: std of the estimate ~1.1 %
-    assert sensors.SensorNoise().gyro((1.0, 2.0, 3.0)) == (1.0, 2.0, 3.0)
-
-
-# -- in-process: the stream parser ------------------------------------------------------------------
-
-
-def _mav(sysid=1, compid=1):
-    return mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-
-
-def _actuator_frame(mav, controls=(0.5,) * 4) -> bytes:
-    """HIL_ACTUATOR_CONTROLS as PX4 sends it armed: mode 1 | 128, flags 1 (lockstep)."""
-    frame = mav.hil_actuator_controls_encode(0, list(controls) + [0.0] * (16 - len(controls)), 129, 1).pack(mav)
-    mav.seq = (mav.seq + 1) % 256
-    return frame
-
-
-def _unknown_id_frame(mav, msg_id=0x7FFF01):
-    """A well-formed MAVLink 2 frame of a message id no dialect defines."""
-    assert msg_id not in mavlink.mavlink_map
-    frame = bytearray(mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav))
-    frame[7:10] = bytes((msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16))
-    return bytes(frame)
-
-
-def _crc_broken(frame: bytes) -> bytes:
-    return frame[:-1] + bytes([frame[-1] ^ 0x5A])
-
-
-# Garbage with stray start markers whose length bytes claim frames longer than what follows:
-# pymavlink's own stream parser would swallow the next real frame.
-GARBAGE = b"\x00\x01noise\xfd\xf0\x00\x00junk\xfe\xc8abc\xff"
-
-
-def test_frame_reader_resynchronises_after_garbage_and_broken_frames():
-    mav = _mav()
-    good = _actuator_frame(mav, (0.25,) * 4)
-    reader = FrameReader()
-    stream = GARBAGE + _crc_broken(_actuator_frame(mav)) + _unknown_id_frame(mav) + good + good
-    msgs = reader.feed(stream)
-    assert [m.get_msgId() for m in msgs] == [93, 93]
-    assert msgs[0].controls[:4] == [0.25] * 4
-    assert reader.bad >= 3
-
-
-def test_frame_reader_takes_frames_split_anywhere_and_keeps_unknown_ids_in_sync():
-    mav = _mav()
-    stream = _actuator_frame(mav) + _unknown_id_frame(mav) + _actuator_frame(mav)
-    reader = FrameReader()
-    names = []
-    for k in range(len(stream)):
-        names += [m.get_type() for m in reader.feed(stream[k : k + 1])]
-    assert names == ["HIL_ACTUATOR_CONTROLS", f"UNKNOWN_{0x7FFF01}", "HIL_ACTUATOR_CONTROLS"] and reader.bad == 0
 
 
 # -- the process ----------------------------------------------------------------------------------------
@@ -229,8 +112,8 @@ class Autopilot:
     def __init__(self, port: int) -> None:
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=RECV_TIMEOUT_S)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.mav = _mav(1, 1)
-        self.parser = _mav(255, 0)
+        self.mav = mav_encoder(1, 1)
+        self.parser = mav_encoder(255, 0)
         self.sensors: list = []
         self.odometry: list = []
         self.states: list = []
@@ -249,7 +132,7 @@ class Autopilot:
     def answer(self, prefix: bytes = b"") -> None:
         if self.controls is None or not self.unanswered:
             return
-        frames = b"".join(_actuator_frame(self.mav, self.controls) for _ in range(self.unanswered))
+        frames = b"".join(actuator_frame(self.mav, self.controls) for _ in range(self.unanswered))
         self.sock.sendall(prefix + frames)
         self.actuators_sent += self.unanswered
         self.unanswered = 0
@@ -375,7 +258,7 @@ def test_garbage_broken_frames_unknown_ids_and_nan_are_survived(start_sim):
     ap.run_steps(10, (0.0,) * 4)
     ap.controls = None
     assert ap.pump()  # the pending step has arrived, unanswered
-    junk = GARBAGE + _crc_broken(_actuator_frame(ap.mav, (1.0,) * 4)) + _unknown_id_frame(ap.mav)
+    junk = GARBAGE + crc_broken(actuator_frame(ap.mav, (1.0,) * 4)) + unknown_id_frame(ap.mav)
     junk += ap.mav.system_time_encode(0, 0).pack(ap.mav)  # a known message the simulator ignores
     ap.controls = (0.0,) * 4
     n = len(ap.sensors)
@@ -466,17 +349,6 @@ def test_bad_options_exit_2_with_one_line(args, needle):
     assert "Traceback" not in r.stderr and r.stdout == ""
 
 
-def test_step_messages_are_valid_mavlink():
-    """Every frame of a step is decoded by pymavlink with a matching CRC."""
-    from sim_bridge.server import SimConfig, Simulator
-
-    sim = Simulator(SimConfig(AF, initial_position_m=(0.0, 0.0, 1.0)), log=lambda *_: None)
-    data = sim.step_bytes()
-    msgs = _mav().parse_buffer(data)
-    assert [m.get_msgId() for m in msgs] == [107, 331, 115]
-    assert {m.time_usec for m in msgs} == {0}
-
-
 class _ScriptedAutopilot(Autopilot):
     """Answers each HIL_SENSOR with controls that are a function of its sim time alone
     (zero until 0.4 s: the controls a free run holds, so two runs get the same inputs)."""
@@ -488,7 +360,7 @@ class _ScriptedAutopilot(Autopilot):
         for sensor in self.sensors[len(self.sensors) - self.unanswered:]:
             t = sensor.time_usec * 1e-6  # stopped (as in a free run) until 0.4 s, then a climb
             u = [0.0] * 4 if t < 0.4 else [1.08 * HOVER_U + 0.01 * math.sin(3.0 * t + k) for k in range(4)]
-            frames += _actuator_frame(self.mav, u)
+            frames += actuator_frame(self.mav, u)
         self.sock.sendall(prefix + frames)
         self.actuators_sent += self.unanswered
         self.unanswered = 0

@@ -1,13 +1,11 @@
-"""Tests of ``flightctl fly``: in-process through ``flightctl.cli.main`` and once as a real process."""
+"""Tests of ``flightctl fly`` in-process, through ``flightctl.cli.main`` (as a real process:
+tests/integration/test_cli_process.py)."""
 
 from __future__ import annotations
 
 import copy
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,12 +15,9 @@ from flightctl.cli import main
 from flightctl.params import DEFAULT_GAINS_PATH
 from flightctl.core.airframe import DEFAULT_AIRFRAME_PATH
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from tests.helpers.cli import METRIC_KEYS
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-METRIC_KEYS = {
-    "controller", "trajectory", "rmse_m", "max_err_m", "rmse_after_2s_m", "final_err_m",
-    "max_tilt_deg", "saturated_fraction", "sim_s", "wall_s",
-}
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -240,46 +235,6 @@ def test_gains_file_not_yaml(capsys, tmp_path):
 def test_no_command_is_an_error(capsys):
     code, _, err = run(capsys)
     assert_clean_failure(code, err, "usage:")
-
-
-# --------------------------------------------------------------------------- real processes
-
-
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env["MPLBACKEND"] = "Agg"
-    return env
-
-
-def test_module_entry_point_subprocess():
-    proc = subprocess.run(
-        [sys.executable, "-m", "flightctl.cli", "fly", "--controller", "pd", "--trajectory", "hover",
-         "--duration", "1", "--json"],
-        cwd=REPO_ROOT, env=_env(), capture_output=True, text=True, timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr
-    metrics = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert METRIC_KEYS <= set(metrics)
-    assert abs(metrics["sim_s"] - 1.0) < 1e-9
-    assert metrics["rmse_m"] < 0.01
-
-
-def _console_script() -> Path | None:
-    script = Path(sys.executable).parent / "flightctl"
-    return script if script.exists() else None
-
-
-@pytest.mark.skipif(_console_script() is None, reason="flightctl console script not installed next to python")
-def test_console_script_bad_input_subprocess():
-    proc = subprocess.run(
-        [str(_console_script()), "fly", "--trajectory", "hover", "--duration", "0.5", "--set", "mass_kg=-1"],
-        cwd=REPO_ROOT, env=_env(), capture_output=True, text=True, timeout=60,
-    )
-    assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr
-    assert "mass_kg" in proc.stderr and "must be > 0" in proc.stderr
-    assert proc.stdout == ""
 
 
 @pytest.mark.parametrize(
