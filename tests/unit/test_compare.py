@@ -16,6 +16,7 @@ from flightctl.sim.compare import SCENARIOS, fly_scenario, run_compare
 BY_NAME = {s.name: s for s in SCENARIOS}
 
 
+@pytest.mark.integration
 def test_report_numbers_are_deterministic_and_match_direct_flights(tmp_path):
     scenarios = [BY_NAME["hover-0.5m"], BY_NAME["circle-gust"]]
     parallel = run_compare(tmp_path / "a", ["pd", "lqr"], scenarios, jobs=2, figures=True, progress=False)
@@ -66,6 +67,7 @@ def test_a_controller_error_is_a_row_not_a_crash(tmp_path):
     assert math.isnan(outcome.rmse_m)
 
 
+@pytest.mark.integration
 def test_cli_refuses_unknown_scenarios_and_controllers(tmp_path):
     run = [sys.executable, "-m", "flightctl.cli", "compare", "--out", str(tmp_path)]
     res = subprocess.run(run + ["--scenarios", "moon-landing"], capture_output=True, text=True, timeout=60)

@@ -136,6 +136,7 @@ def _odometry_state(x, y, z, q, v_frd, rates_frd):
     return edge.vehicle_state(out)
 
 
+@pytest.mark.compiled
 def test_the_compiled_odometry_state_is_the_composition_to_the_bit():
     """edge.odometry_state (the daemon's every sensor step, compiled) against
     state_from_odometry (the frame changes of flightctl.core.frames composed), on random
@@ -193,6 +194,7 @@ def _fast_state(data: bytes):
     return found, ((int(t[0]), edge.vehicle_state(out)) if found == 1 else None)
 
 
+@pytest.mark.compiled
 def test_a_simulator_step_takes_the_compiled_path_to_the_parsers_state():
     """edge.sim_step_state (the daemon's lockstep step, one compiled call) gives the state the
     general path (FrameReader + odometry_state) gives, to the bit, for the simulator's steps
@@ -209,6 +211,7 @@ def test_a_simulator_step_takes_the_compiled_path_to_the_parsers_state():
     assert found == -1
 
 
+@pytest.mark.compiled
 def test_the_compiled_path_reads_truncated_payloads_and_any_time_as_the_parser_does():
     """MAVLink 2 drops a payload's trailing zero bytes, also part-way through a field: an
     ODOMETRY whose last non-zero byte is the low byte of a subnormal yaw rate, with every later
@@ -226,6 +229,7 @@ def test_the_compiled_path_reads_truncated_payloads_and_any_time_as_the_parser_d
         assert state[0] == t and state[1].body_rate_rad_s[2] != 0.0
 
 
+@pytest.mark.compiled
 def test_anything_but_one_clean_step_goes_to_the_general_parser():
     """Bytes the compiled path does not take whole (0: the daemon parses them the general way):
     a broken CRC, a cut-off frame, garbage, two steps at once, a frame the daemon reads
@@ -251,6 +255,7 @@ def wire_hil_sensor_frame(step: bytes) -> bytes:
     return step[:12 + step[1]]
 
 
+@pytest.mark.compiled
 def test_the_compiled_actuator_frame_is_the_codecs_frame():
     """edge.actuator_frame (the daemon's answer to every simulator step) against
     HIL_ACTUATOR_CONTROLS packed by its codec: random commands in [0, 1], NaN and exact

@@ -37,6 +37,7 @@ def test_timer_delays_round_up_to_a_millisecond(delay_s, expected_s):
     assert eventloop.timer_delay_s(delay_s) == pytest.approx(expected_s, abs=1e-12)
 
 
+@pytest.mark.integration  # a child interpreter, for a heap and sys.modules of its own
 def test_freezing_the_startup_heap_makes_a_full_collection_cheap():
     """Both processes freeze what start-up built before they serve: in a daemon-sized heap
     (its modules and pipelines imported and built) a full collection took ~0.1 s, 50

@@ -125,6 +125,7 @@ def test_long_flight_is_downsampled():
     assert flight.t_s[0] == r.t_s[0] and flight.t_s[-1] == r.t_s[-1]
 
 
+@pytest.mark.integration  # a child interpreter, for a heap and sys.modules of its own
 def test_import_is_lazy_and_pyplot_free():
     code = """
 import sys, tempfile

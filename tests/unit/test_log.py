@@ -169,6 +169,7 @@ def test_truncated_file_reads_up_to_its_last_chunk(tmp_path):
         read_log(tmp_path / "missing.mcap")
 
 
+@pytest.mark.integration
 def test_log_cli_on_truncated_and_bad_files(tmp_path):
     path = tmp_path / "a.mcap"
     write_sample(path).close()
@@ -220,6 +221,7 @@ def _wait_for_file(path: Path, timeout_s: float = 10.0) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.integration
 def test_flight_log_of_a_lockstep_flight_has_every_channel_and_plots(tmp_path):
     from flightctl.launch import start_stack
 
@@ -283,6 +285,7 @@ def test_flight_log_of_a_lockstep_flight_has_every_channel_and_plots(tmp_path):
         "log_motors.png", "log_path3d.png", "log_position.png", "log_velocity.png"]
 
 
+@pytest.mark.integration
 def test_kill_9_leaves_a_log_that_reads_to_within_a_second(tmp_path):
     from flightctl.launch import start_stack
 
@@ -305,6 +308,7 @@ def test_kill_9_leaves_a_log_that_reads_to_within_a_second(tmp_path):
     assert "TAKEOFF" in [m["mode"] for _, m in contents.messages["/mode"]]
 
 
+@pytest.mark.integration
 def test_daemon_killed_alone_the_writer_finalises_the_file(tmp_path):
     from flightctl.launch import start_stack
 
@@ -330,6 +334,7 @@ def test_daemon_killed_alone_the_writer_finalises_the_file(tmp_path):
     assert contents.messages["/vehicle/state"][-1][0] * 1e-9 >= flown_s - 0.1
 
 
+@pytest.mark.integration
 def test_slow_disk_drops_log_records_not_control_ticks(tmp_path):
     """Real time, the writer emulating a disk that takes 1 s per chunk and a small queue:
     records are dropped and counted, the 500 Hz loop keeps its deadlines."""
@@ -398,6 +403,7 @@ def test_a_malformed_datagram_does_not_swallow_the_next_ones(tmp_path):
     assert all(m["fields"]["type"] == 6 for m in logged if m["name"] == "HEARTBEAT")
 
 
+@pytest.mark.integration
 def test_a_log_file_that_cannot_be_created_is_a_clear_error_at_start(tmp_path):
     """The writer process reports whether it created the file; the daemon refuses to start
     with a message naming the file and the reason (it used to fly on with a dead writer and

@@ -143,6 +143,7 @@ def stack():
 
 
 
+@pytest.mark.integration
 def test_list_returns_every_parameter_once(stack):
     gcs = stack.gcs
     gcs.send(gcs.mav.param_request_list_encode(1, 1))
@@ -163,6 +164,7 @@ def test_list_returns_every_parameter_once(stack):
     assert param_value(seen[ParameterStore.index_of("PD_POS_KP_X")]) == pytest.approx(17.0)
 
 
+@pytest.mark.integration
 def test_mavlink_ftp_is_refused_at_once_so_the_ground_station_falls_back(stack):
     gcs = stack.gcs
     path = b"@PARAM/param.pck?withdefaults=1"  # what MAVProxy asks for before PARAM_REQUEST_LIST
@@ -177,6 +179,7 @@ def test_mavlink_ftp_is_refused_at_once_so_the_ground_station_falls_back(stack):
         gcs.wait("FILE_TRANSFER_PROTOCOL", 0.5)
 
 
+@pytest.mark.integration
 def test_read_by_name_and_index_and_refusals(stack):
     gcs = stack.gcs
     by_name = gcs.param_read("COM_OF_LOSS_T")
@@ -225,6 +228,7 @@ def _step_time(api, east_m: float, timeout_sim_s: float = 12.0) -> float:
     return math.inf
 
 
+@pytest.mark.integration
 def test_an_attitude_rate_the_sensor_steps_cannot_carry_is_refused(stack):
     """Lockstep ticks on the simulator's sensor steps (500 Hz here): 1000 Hz divides the
     physics rate but would tick at 500 Hz with controllers timed for 1 kHz, so it is refused."""
@@ -234,6 +238,7 @@ def test_an_attitude_rate_the_sensor_steps_cannot_carry_is_refused(stack):
     gcs.said("attitude rate 1000 Hz does not divide the 500 Hz sensor rate")
 
 
+@pytest.mark.integration
 def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
     api, gcs = stack.api, stack.gcs
     assert param_value(gcs.param_set("MIS_TAKEOFF_ALT", 1.5)) == 1.5
@@ -266,6 +271,7 @@ def test_softer_gain_gives_a_slower_step_and_takeoff_altitude_applies(stack):
 
 
 
+@pytest.mark.integration
 @pytest.mark.skipif(not os.path.exists(MAVPROXY), reason="MAVProxy is not installed")
 def test_mavproxy_param_show_and_set():
     ports = Ports.free()
@@ -409,6 +415,7 @@ def test_lqr_weights_reach_the_mpc_fallback(setup):
     asyncio.run(run())
 
 
+@pytest.mark.integration
 def test_attitude_rate_change_retimes_the_lockstep_loop(tmp_path):
     """RATE_ATT_HZ set over MAVLink while disarmed: the loop ticks on the new grid (seen in
     the flight log: 2 ms between ticks before, 10 ms after; 100 Hz divides the simulator's

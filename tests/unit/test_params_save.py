@@ -111,6 +111,7 @@ def run_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
                           timeout=timeout_s)
 
 
+@pytest.mark.integration
 def test_save_over_mavlink_then_a_daemon_on_the_file_has_the_same_parameters(tmp_path):
     path = tmp_path / "tuned.yaml"
     s = start_stack()
@@ -145,6 +146,7 @@ def test_save_over_mavlink_then_a_daemon_on_the_file_has_the_same_parameters(tmp
     assert after == before
 
 
+@pytest.mark.integration
 def test_save_says_what_went_wrong_without_a_traceback(tmp_path):
     import socket
 
