@@ -603,7 +603,8 @@ def test_euler_angles_of_axes_match_the_quaternion_route(rpy):
 
 
 @pytest.mark.parametrize("yaw_rad", [math.pi / 2, math.pi, -2.5])
-@pytest.mark.parametrize("name", SETPOINT_CONTROLLERS)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "nmpc" else n
+                                  for n in SETPOINT_CONTROLLERS])  # nmpc: ~6 s a heading
 def test_every_setpoint_controller_recovers_an_offset_at_any_heading(name, yaw_rad):
     """A hover setpoint at a heading other than east (ENU yaw 0): MAVLink's yaw 0 faces north,
     ENU 90 degrees. The hover LQR, designed at yaw 0, once flew away there (21 m in 5 s)."""

@@ -95,6 +95,7 @@ MEASURED_RMSE_M = {
 }
 
 
+@pytest.mark.slow
 @needs_casadi
 @pytest.mark.parametrize("tau_s,trajectory,profile", sorted(MEASURED_RMSE_M))
 def test_tracks_the_circle_and_diamond_within_measured_bounds(tau_s, trajectory, profile):
@@ -213,6 +214,7 @@ def test_without_casadi_building_it_is_a_clear_error(monkeypatch, capsys):
     make_controller("mpc", setup.airframe, setup.params)  # the rest of the stack does not need it
 
 
+@pytest.mark.slow
 @needs_casadi
 def test_without_a_trajectory_it_holds_the_setpoint_and_converges():
     """Setpoint mode (the service): the reference held over the horizon, as the LTV MPC
