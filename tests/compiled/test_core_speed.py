@@ -5,7 +5,7 @@ tick with numba (flightctl.core.jit: no fastmath, IEEE operations in source orde
 calls out (the RK4 stages, the flat reference state, the mixer's fast path), by skipping
 work whose result is known exactly (cos and sin of yaw 0) and by building NamedTuples with
 ``tuple.__new__``. Each claims the same floating-point result as the form it replaced;
-tests/test_speed_equivalence.py holds whole flights to recorded values within 1e-12, these
+tests/compiled/test_speed_equivalence.py holds whole flights to recorded values within 1e-12, these
 hold each step to the bit (``==`` on floats, or ``repr`` where the sign of a zero matters).
 """
 
@@ -113,7 +113,7 @@ def test_compiled_plant_step_equals_its_stages_interpreted_to_the_bit(layout, in
 
 @pytest.mark.parametrize("yaw_rad", [0.0, -0.0])
 def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers(yaw_rad):
-    # The skipped cos(0) and sin(0); tests/test_speed_equivalence.py checks random yaws.
+    # The skipped cos(0) and sin(0); tests/compiled/test_speed_equivalence.py checks random yaws.
     m, g = 0.030, 9.81
     min_force_z_n = 0.1 * m * g
     rnd = random.Random(12)

@@ -115,7 +115,7 @@ def _flat(fields) -> list[float]:
 
 def _same(a, b) -> bool:
     """Equal (a zero equal to a zero of either sign, as swap_attitude's quaternion is to the
-    composed one, tests/test_frames.py), NaN matching NaN."""
+    composed one, tests/unit/test_frames.py), NaN matching NaN."""
     return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
 
 

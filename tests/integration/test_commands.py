@@ -1,7 +1,7 @@
 """Commands and the telemetry that shows their effect, on the wire: COMMAND_INT, the
 COMMAND_ACK contract, forced arming and disarming, PING, SET_MESSAGE_INTERVAL, the
 HEARTBEAT's mode and status, ATTITUDE_QUATERNION against ATTITUDE and SYS_STATUS's pre-arm
-bit. Driven as tests/test_service.py drives the service: the real daemon and the real plant
+bit. Driven as tests/integration/test_service.py drives the service: the real daemon and the real plant
 in lockstep over real sockets, the bundled pymavlink client on each link.
 
 The expected values are PX4's (custom_mode = main << 16 | sub << 24, system_status 3 standby /
@@ -44,7 +44,7 @@ ACK_WALL_LIMIT_S = 0.5  # MAVSDK resends after 0.5 s
 
 @pytest.fixture()
 def stack():
-    """tests/test_service.py's stack fixture, without the flight log."""
+    """tests/integration/test_service.py's stack fixture, without the flight log."""
     s = start_stack(serve_args=NO_LOG)
     yield s
     s.stop()

@@ -11,7 +11,7 @@ import pytest
 from flightctl.launch import start_stack
 from tests.helpers.service import SET_MODE, take_off
 
-HOVER_THRUST = 0.30 / 0.575  # weight / max collective thrust (normalised), as tests/test_service.py
+HOVER_THRUST = 0.30 / 0.575  # weight / max collective thrust (normalised), as tests/integration/test_service.py
 IGNORE_POSITION, IGNORE_VELOCITY, IGNORE_ACCELERATION = 0b111, 0b111 << 3, 0b111 << 6
 IGNORE_YAW, IGNORE_YAW_RATE = 1 << 10, 1 << 11
 IGNORE_ATTITUDE = 1 << 7

@@ -3,7 +3,7 @@ compensator, the integral wrapper and the three controllers' one-tick behaviour.
 
 Conventions (flightctl.core.rotation): world z up, body FLU, q = (w, x, y, z) body to world,
 Z-Y-X Euler angles. Everything here is pure math or a handful of controller ticks; the
-closed-loop flights live in tests/test_flight.py.
+closed-loop flights live in tests/unit/test_flight.py.
 """
 
 from __future__ import annotations
@@ -587,7 +587,7 @@ def test_every_controller_builds_without_a_trajectory_as_the_service_builds_it()
     state = VehicleState((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     for name in SETPOINT_CONTROLLERS:
         if name == "nmpc" and importlib.util.find_spec("casadi") is None:
-            continue  # the optional extra (tests/test_nmpc.py covers its absence)
+            continue  # the optional extra (tests/unit/test_nmpc.py covers its absence)
         wrench = make_controller(name, AF, PARAMS).update(0.0, state, ref)
         assert wrench.thrust_n == pytest.approx(AF.weight_n, rel=0.02), name
 

@@ -2,7 +2,7 @@
 clearance, dynamic consistency, the flown plan, the scenario file and ``flightctl plan``.
 
 Bounds on flights are measured values (deterministic lockstep) plus ~25 %, as in
-tests/test_tvlqr.py, at both ends of the public Crazyflie motor models (0.005 s, 0.072 s).
+tests/unit/test_tvlqr.py, at both ends of the public Crazyflie motor models (0.005 s, 0.072 s).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ The flights build the pipeline here (the controller is not registered by name ye
 ``flight.build_pipeline`` will once it is: ``make_controller`` wraps every controller in the
 z integral of params/gains.yaml, so these numbers are what ``fly("se3", ...)`` will give.
 Bounds come from measured runs (deterministic lockstep, so they do not flake) with a margin
-of roughly 25 % above each motor time constant's value, as in tests/test_flight.py.
+of roughly 25 % above each motor time constant's value, as in tests/unit/test_flight.py.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ ending in the DARE cost-to-go is the DARE gain's), the preview against the sched
 defects, and the closed loop on the nonlinear plant as ``flightctl fly`` flies it
 (``make_controller`` wraps the MPC in the z integral like every controller). Closed-loop
 bounds are measured values (deterministic lockstep; the solve-time budget is on thread
-CPU time, so a loaded machine does not change a run) plus ~25 %, as in tests/test_flight.py,
+CPU time, so a loaded machine does not change a run) plus ~25 %, as in tests/unit/test_flight.py,
 at both ends of the public Crazyflie motor models (0.005 s and 0.072 s).
 """
 

@@ -4,7 +4,7 @@ The model is checked against the plant over one shooting interval, the closed lo
 nonlinear plant as ``flightctl fly`` flies it (inside the z integral, like every
 controller). Closed-loop bounds are measured values (deterministic lockstep; the flights
 here use a 1 s solve budget so that a loaded machine cannot make a solve late, as in
-tests/test_mpc.py; the late path has its own test) plus ~25 %, as in tests/test_flight.py.
+tests/unit/test_mpc.py; the late path has its own test) plus ~25 %, as in tests/unit/test_flight.py.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def test_tracks_the_circle_and_diamond_within_measured_bounds(tau_s, trajectory,
 @needs_casadi
 def test_beats_the_linear_mpc_on_the_constant_circle_with_the_slow_motor():
     """Issue 5's target case (<= 10 mm): measured 7.53 mm against the LTV MPC's 9.05 mm
-    (tests/test_mpc.py pins that one); the nonlinear model holds through the start, where
+    (tests/unit/test_mpc.py pins that one); the nonlinear model holds through the start, where
     the vehicle tilts hard from rest and the rotors saturate."""
     nmpc = flight(0.072, "circle", "constant").metrics()["rmse_m"]
     assert nmpc <= 0.010

@@ -2,7 +2,7 @@
 recursion, the controller tick, and closed-loop flights on the nonlinear plant.
 
 Closed-loop bounds are measured values (deterministic lockstep) plus ~25 %, as in
-tests/test_flight.py, for both ends of the public Crazyflie motor models (0.005 s and
+tests/unit/test_flight.py, for both ends of the public Crazyflie motor models (0.005 s and
 0.072 s). The TVLQR is wrapped in integral action exactly as ``make_controller`` wraps
 every controller, so it is compared with ``fly("lqr", ...)`` on equal terms.
 """

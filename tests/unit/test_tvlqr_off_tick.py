@@ -102,7 +102,7 @@ def test_while_a_cell_is_pending_the_nearest_designed_cell_flies():
 
 def test_inline_mode_is_the_default_and_designs_in_update(monkeypatch):
     """In-process held flights without an owner (``flightctl fly --no-preview``, the tests of
-    tests/test_tvlqr.py) keep designing inline."""
+    tests/unit/test_tvlqr.py) keep designing inline."""
     dares = count_dares(monkeypatch)
     ctrl = TVLQR(AF, None, Q_DIAG, DEFAULT_R_DIAG)
     assert ctrl.defer_held_designs is False
