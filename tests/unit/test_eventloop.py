@@ -49,9 +49,10 @@ def test_freezing_the_startup_heap_makes_a_full_collection_cheap():
 
     code = (
         "import gc, json, time\n"
-        "from flightctl.sim.flight import build_pipeline, load_setup\n"
+        "from flightctl.controllers.pipeline import build_pipeline\n"
+        "from flightctl.params import load_setup\n"
         "import flightctl.service.daemon, flightctl.log.process\n"
-        "from sim_bridge import eventloop\n"
+        "from flightctl.mavlink import eventloop\n"
         "s = load_setup(); p = build_pipeline('lqr', s.airframe, s.params)\n"
         "gc.collect(); t = time.perf_counter(); gc.collect(); before = time.perf_counter() - t\n"
         "frozen = eventloop.freeze_startup_heap()\n"

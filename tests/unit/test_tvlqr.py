@@ -452,7 +452,7 @@ def test_constant_rate_circle_is_decided_by_its_velocity_steps(tau_s):
     "Q_z = 16 Q_x,y makes the optimal gain trade horizontal error for vertical (roll torque "
     "per m of z error 2.4x that per m of y error); the unmodelled thrust lag keeps making z "
     "errors, so y error triples. The jerk steps at every corner (rate steps of ~2 rad/s) add "
-    "transients no linearisation covers. docs/results.md, "TVLQR".",
+    "transients no linearisation covers. docs/results.md, 'TVLQR'.",
 )
 @pytest.mark.parametrize("tau_s", MOTOR_TAUS_S)
 def test_tvlqr_beats_hover_lqr_on_the_diamond(tau_s):

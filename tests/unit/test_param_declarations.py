@@ -40,7 +40,7 @@ from flightctl.service.parameters import CONTROLLER_CHOICES, PARAMETERS, Paramet
 
 GAINS = load_yaml_mapping(DEFAULT_GAINS_PATH)
 ROOT = next(p for p in Path(__file__).resolve().parents if (p / "pyproject.toml").is_file())
-BASE_COMMIT_PARAMS = ROOT / "tests" / "data" / "params_4589245"
+BASE_COMMIT_PARAMS = ROOT / "tests" / "unit" / "data" / "params_4589245"
 PRESETS = {"gains_tracking.yaml": TRACKING_GAINS_PATH, "gains_seed001.yaml": SEED001_GAINS_PATH}
 
 #: The MAVLink table at commit 4589245, before it was generated: (name, YAML key, type) by
