@@ -21,7 +21,7 @@ from flightctl.service.param_yaml import saved_text  # noqa: E402
 from flightctl.mavlink.param_values import decode_value  # noqa: E402
 from flightctl.service.parameters import PARAMETERS  # noqa: E402
 
-#: The daemon's ids (flightctl.service.daemon): PX4's autopilot 1/1.
+#: The daemon's ids (flightctl.service.links): PX4's autopilot 1/1.
 TARGET_SYSTEM, TARGET_COMPONENT = 1, 1
 #: We speak as a ground-station component (MAV_COMP_ID_MISSIONPLANNER), not as MAVProxy (230).
 SOURCE_SYSTEM, SOURCE_COMPONENT = 255, 190
