@@ -76,7 +76,7 @@ mpc:                   # linear time-varying MPC (seed 000 "MPC"; issue 5 item 2
   rotor_thrust_weight: 1000.0       # R per rotor, 1/N^2: Bryson 1/(0.03 N)^2, a fifth of the 0.144 N range
   model_motor_lag: true             # rotor thrusts as first-order lagged states (motor_time_constant_s); the MPC plans the lead
   envelope_position_m: 0.15         # the linear model's reach: beyond this position error (or tilt) the hover LQR flies,
-  envelope_tilt_deg: 60.0           # back to the MPC within half of both (measured: tests/test_mpc.py)
+  envelope_tilt_deg: 60.0           # back to the MPC within half of both (measured: tests/unit/test_mpc.py)
   solve_time_budget_s: 0.01         # replan CPU time (s) beyond which it is late -> hover LQR until the next one; half the 20 ms period
   max_iterations: 200               # OSQP max_iter (~5 ms here); measured at most 40 in flight, 35 on re-entering the envelope
   rho: 1.0                          # OSQP's initial ADMM step: OSQP's 0.1 took 200 iterations on re-entry, 0.3 70, 1 35, 3 35, 10 230

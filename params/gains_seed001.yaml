@@ -1,7 +1,7 @@
 # Seed 001's PD tables (tables 2 and 3 of the course report), for reproducing its result.
 # An overlay of gains.yaml: it holds only the keys it changes, every other key is gains.yaml's
 # (docs/parameters.md, "Overlays"). The position gains are seed 001's table 2, which
-# gains.yaml keeps exactly. This preset does not fly: tests/test_seed_gains.py pins that
+# gains.yaml keeps exactly. This preset does not fly: tests/unit/test_seed_gains.py pins that
 # (linear and nonlinear) and pins the seed's numbers of both tables.
 
 base: gains.yaml

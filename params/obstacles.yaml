@@ -6,7 +6,7 @@
 # only that the trajectory ends at the origin and avoids two spheres. The numbers marked "ours" are
 # chosen at Crazyflie scale so that the straight line from start to goal passes through both
 # spheres off-centre (the plan must go round each, on the side of less effort) and the plan stays
-# gentle enough to be tracked (measured max tilt 7 deg, speed 1.4 m/s; tests/test_ddp.py).
+# gentle enough to be tracked (measured max tilt 7 deg, speed 1.4 m/s; tests/unit/test_ddp.py).
 
 start_m: [2.4, 1.2, 1.0]          # ours: seed 002 gives no start; 2.9 m from the goal, hovering at rest
 goal_m: [0.0, 0.0, 0.0]           # seed 002 sec. 3: "the quadcopter was set to finish its trajectory at the origin"
@@ -15,10 +15,10 @@ horizon_s: 4.0                    # ours: seed 002 gives no horizon; mean speed 
 step_s: 0.02                      # ours: DDP knot spacing (snap held per step, the path exact in between); 200 steps
 
 # Stated clearance: the gap between the vehicle's bounding sphere and each obstacle's surface stays
-# >= safety_margin_m, on the planned path and (tests/test_ddp.py) on the tracked flights. The sphere's
+# >= safety_margin_m, on the planned path and (tests/unit/test_ddp.py) on the tracked flights. The sphere's
 # radius is the airframe file's arm_length_m (params/crazyflie.yaml, 0.046 m: centre to rotor hub);
 # the propeller discs reach beyond the hubs by their radius and use up part of the margin.
-safety_margin_m: 0.05             # ours: 5 cm: the propeller discs plus the tracked flights' error (< 5 mm, tests/test_ddp.py)
+safety_margin_m: 0.05             # ours: 5 cm: the propeller discs plus the tracked flights' error (< 5 mm, tests/unit/test_ddp.py)
 
 obstacles:                        # spheres; seed 002 Figure 1 draws two, between start and goal
   - centre_m: [1.6, 0.85, 0.75]   # ours: 0.1 m off the start-goal line at a third of the way

@@ -7,7 +7,7 @@ plant to the next sensor step (:func:`sim_bridge.plant.run_steps`) and pack that
 HIL_SENSOR and ODOMETRY (:func:`sim_bridge.sensors.sensor_frames`). Called one by one from
 Python they cost the simulator about 19 us an exchange here, most of it the interpreter
 between them; :func:`exchange` runs the four in one call, on the same arrays, and the caller
-does the bookkeeping after it (tests/test_lockstep.py holds it to the stages run one by one,
+does the bookkeeping after it (tests/compiled/test_lockstep.py holds it to the stages run one by one,
 byte for byte and state for state).
 """
 

@@ -287,7 +287,7 @@ def sensor_step_values(x, on_ground, k, c, values, time_usec):
     :class:`~sim_bridge.plant.Quadrotor`'s array and constants ``k``) into ``values``
     (:attr:`SensorStep.values`; ``c`` is :attr:`SensorStep.constants`): what
     :func:`hil_sensor_fields` and :func:`odometry_fields` give, written out, exactly (a zero may
-    differ in sign, as :func:`~flightctl.core.frames.swap_attitude`'s does; tests/test_wire.py).
+    differ in sign, as :func:`~flightctl.core.frames.swap_attitude`'s does; tests/compiled/test_wire.py).
 
     The frame changes of :mod:`flightctl.core.frames` are the fixed signs and permutations they
     are (``q_NED_FRD = q_ENU_NED q_ENU_FLU q_FLU_FRD`` is a constant linear map of the four

@@ -381,10 +381,10 @@ class SimServer:
     def on_data(self, link: _Link, data: bytes) -> None:
         """Bytes from the autopilot. A read that is one HIL_ACTUATOR_CONTROLS and nothing else
         (every lockstep answer) is decoded by one compiled call (:func:`wire.actuator_controls`),
-        anything else by the frame reader, with the same effect (tests/test_sim_bridge.py).
+        anything else by the frame reader, with the same effect (tests/integration/test_sim_bridge.py).
         The answer that completes a lockstep step, when nothing else is due (no pacing),
         runs the whole exchange in one compiled call (:meth:`Simulator.lockstep_exchange`),
-        unless ``compiled_exchange`` is off (tests/test_lockstep.py holds the two equal)."""
+        unless ``compiled_exchange`` is off (tests/compiled/test_lockstep.py holds the two equal)."""
         if link is not self.link:
             return
         n = len(data)

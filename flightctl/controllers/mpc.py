@@ -52,7 +52,7 @@ at the solve to the predicted one a step later: cubic Hermite for positions and 
 linear for rates, the lag for the rotor thrusts; ``K`` the continuous LQR gain of the same
 model and weights at hover), so ticks stay cheap; a feedback tick that leaves the rotor
 box is brought back by the mixer's saturation priority (:meth:`Mixer.rotor_thrusts_n`)
-and counted. Measured (tests/test_mpc.py; docs/controllers.md, "mpc"): the feedback lowers the RMSE by 1-9 % against
+and counted. Measured (tests/unit/test_mpc.py; docs/controllers.md, "mpc"): the feedback lowers the RMSE by 1-9 % against
 holding the first input, most under a gust or a heavier vehicle.
 
 **The bound-free shortcut** (``unconstrained_shortcut``). Most replans have no bound

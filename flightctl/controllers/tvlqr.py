@@ -30,7 +30,7 @@ Model (seed 000 eq. 3, written with matrices; frames of :mod:`flightctl.core.rot
 
 At hover the Jacobians reduce to :func:`flightctl.models.dynamics.hover_linearization` exactly.
 
-Decisions (measured in ``tests/test_tvlqr.py`` and ``benchmarks/bench_tvlqr.py``):
+Decisions (measured in ``tests/unit/test_tvlqr.py`` and ``benchmarks/bench_tvlqr.py``):
 
 * The reference attitude is that of :func:`~flightctl.controllers.base.thrust_vector_attitude`
   (body z along the thrust, ``b2 = b3 x (cos yaw, sin yaw, 0)``), the convention every

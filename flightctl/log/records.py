@@ -271,7 +271,7 @@ def message_name(msgid: int) -> str:
 
 
 #: The daemon's 50 Hz telemetry: decoded by flightctl.mavlink.wire's codecs (one struct call, CRC
-#: checked, the same dict as pymavlink's: tests/test_wire.py) rather than pymavlink's parser,
+#: checked, the same dict as pymavlink's: tests/compiled/test_wire.py) rather than pymavlink's parser,
 #: which took a tenth of the writer's time for these frames alone.
 _FIELD_CODECS = {codec.msgid: codec for codec in wire.TELEMETRY}
 

@@ -54,7 +54,7 @@ def freeze_startup_heap() -> int:
     collector's reach (``gc.freeze``), so that a full collection during flight traverses
     only what the flight allocated. Measured in the daemon after start-up: 128 k objects,
     a full collection 112 ms (56 attitude periods lost in real time) before, under 1 ms
-    after (tests/test_eventloop.py). The objects are not freed by this; a flight stack
+    after (tests/unit/test_eventloop.py). The objects are not freed by this; a flight stack
     keeps its start-up objects anyway. Returns how many were frozen."""
     import gc
 

@@ -6,7 +6,7 @@ way, HIL_ACTUATOR_CONTROLS the other). pymavlink builds a message object per fra
 decode, walks its generic parser: 27 us to pack an ODOMETRY and 63 us to parse one here,
 most of a lockstep step's budget. :class:`Codec` does the same wire format from pymavlink's
 own tables (wire field order, ``struct`` layout, CRC extra, array lengths), so it is
-byte-identical to pymavlink (``tests/test_wire.py`` checks it against pymavlink's encoder and
+byte-identical to pymavlink (``tests/compiled/test_wire.py`` checks it against pymavlink's encoder and
 decoder) and uses pymavlink's CRC (``fastcrc`` underneath): no MAVLink definitions are
 written out by hand here. The compiled paths (:func:`pack_frame`, :func:`lone_frame`) read the
 same tables and compute the same CRC by a 256-entry table.
@@ -218,7 +218,7 @@ def pack_frame(values, start, layout, time_usec, seq, sysid, compid, out, pos):
     below 2^53), except a first field of type uint64 (the hot messages' ``time_usec``), which
     is ``time_usec``, exact; ``layout`` is the codec's :attr:`Codec.layout`. The payload's trailing zeros
     are truncated (one byte kept) and the CRC is MCRF4XX with the message's CRC extra: the
-    bytes :meth:`Codec.pack` writes (tests/test_wire.py). Where ``Codec.pack`` (``struct``)
+    bytes :meth:`Codec.pack` writes (tests/compiled/test_wire.py). Where ``Codec.pack`` (``struct``)
     raises, this saturates: a finite value beyond float32's range packs as an infinity, an
     integer outside its field's range wraps; the simulator's values stay far inside both
     (its safety limits stop the plant first)."""
@@ -324,7 +324,7 @@ class FrameBatch:
     """Several message types packed together by one compiled call (:func:`pack_frames`): a
     burst of telemetry, each message's fields set by :meth:`set`, the ones due selected by a
     bit mask. The bytes are :meth:`Codec.pack`'s for each selected message, in the batch's
-    order, with consecutive sequence numbers (tests/test_wire.py)."""
+    order, with consecutive sequence numbers (tests/compiled/test_wire.py)."""
 
     def __init__(self, codecs: tuple[Codec, ...]) -> None:
         if len(codecs) > 62:

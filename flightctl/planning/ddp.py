@@ -36,7 +36,7 @@ per iteration). By default that part is dropped (Gauss-Newton on the penalty's r
 activation shell, the dropped term is ~1e-2 of the kept one. Measured on the default
 scenario: 40 iterations without a single rejected backward pass, against 46 iterations
 and 41 rejected passes with the exact Hessian (1.9x the time), to the same plan within
-0.03 mm (``tests/test_ddp.py``). ``solve_ddp(..., exact_hessian=True)`` runs the exact one.
+0.03 mm (``tests/unit/test_ddp.py``). ``solve_ddp(..., exact_hessian=True)`` runs the exact one.
 
 **The cost.** Over ``k = 0 .. N-1`` (``N = horizon / h``)::
 

@@ -113,7 +113,7 @@ def actuator_frame(c1, c2, c3, c4, armed, lockstep, time_usec, seq, sysid, compi
     ``time_usec`` the simulator's step being answered. ``values`` (:func:`actuator_values`)
     is the scratch the frame is packed from by :func:`flightctl.mavlink.wire.pack_frame` with
     ``layout`` (:data:`ACTUATOR_LAYOUT`) into ``out`` (at least :data:`ACTUATOR_FRAME_BYTES`):
-    the frame ``Codec.pack`` writes for the same fields (tests/test_edge.py)."""
+    the frame ``Codec.pack`` writes for the same fields (tests/unit/test_edge.py)."""
     if armed:
         values[1], values[2], values[3], values[4] = c1, c2, c3, c4
     else:

@@ -170,7 +170,7 @@ class SimulatorLink:
 
         A lockstep step's bytes (its ODOMETRY among the frames skipped here, nothing held
         over) go through one compiled call, :func:`edge.sim_step_state`; anything else
-        through the parser, which gives the same state (tests/test_edge.py). A step whose
+        through the parser, which gives the same state (tests/unit/test_edge.py). A step whose
         quaternion cannot be normalised raises ValueError on either path before any of it is
         taken (the vehicle clock does not move)."""
         if self.log is not None:
