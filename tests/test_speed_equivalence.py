@@ -7,9 +7,9 @@ promise that results change by floating-point noise only. Two kinds of check hol
 * recorded values: whole flights and plant runs recorded from the implementation before
   the rewrite (commit 0f3baaa), with every parameter they use pinned here, so a retuned
   params/gains.yaml does not move them;
-* plain formulations: a textbook RK4 of the rigid body, the composition of the shared
-  controller helpers, the Euler-angle form of seed 000's thrust law, the builtins
-  ``min``/``max``, and the mixer's full saturation logic, each against its fast path.
+* plain formulations: a textbook RK4 of the rigid body, the Euler-angle form of seed 000's
+  thrust law, the builtins ``min``/``max``, and the mixer's full saturation logic, each
+  against its fast path.
 """
 
 from __future__ import annotations
@@ -21,13 +21,7 @@ from dataclasses import dataclass
 import pytest
 
 from flightctl.controllers import make_controller
-from flightctl.controllers.base import (
-    desired_axes,
-    euler_angles_and_rates,
-    euler_angles_of_axes,
-    euler_rates,
-    jerk_body_rates,
-)
+from flightctl.controllers.base import desired_axes, euler_angles_and_rates, euler_angles_of_axes, jerk_body_rates
 from flightctl.controllers.integral import IntegralAction
 from flightctl.controllers.lqr import LQR, flat_reference_state
 from flightctl.controllers.luukkonen import LuukkonenGains, LuukkonenPD
@@ -38,7 +32,7 @@ from flightctl.controllers.motor_lag import MotorLagCompensator
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, SafetyLimits, Wind
-from flightctl.core.rotation import quat_to_matrix, wrap_pi
+from flightctl.core.rotation import euler_rates, quat_to_matrix, wrap_pi
 
 # The rewrite reorders a few float operations (inertia divided out once, the quaternion's
 # 1/2 moved into the step sizes, the body z axis read from the quaternion in luukkonen-pd):
@@ -435,12 +429,6 @@ def random_states_and_references(n: int, seed: int):
             rnd.uniform(-2, 2),
         )
         yield 0.002 * i, state, reference
-
-
-def test_euler_angles_and_rates_equals_the_angles_and_euler_rates():
-    for _, state, _ in random_states_and_references(2000, seed=1):
-        (roll, pitch, yaw), rates = euler_angles_and_rates(state.attitude_q, state.body_rate_rad_s)
-        assert rates == euler_rates(roll, pitch, state.body_rate_rad_s)  # the same lines, to the bit
 
 
 def test_lqr_flat_reference_state_is_the_composition_of_the_shared_helpers():

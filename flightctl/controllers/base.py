@@ -14,6 +14,7 @@ import math
 import numpy as np
 from typing import Protocol
 
+from flightctl.core.kernels import euler_angles_and_rates  # noqa: F401  (compiled: see its docstring)
 from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
 from flightctl.core.rotation import Quat, Vec3, matrix_to_quat
 
@@ -132,48 +133,11 @@ def limit_tilt(force_x: float, force_y: float, force_z: float, tilt_max_rad: flo
     return force_x, force_y, force_z, limited
 
 
-def euler_angles_and_rates(attitude_q: Quat, body_rate_rad_s: Vec3) -> tuple[Vec3, Vec3]:
-    """Z-Y-X Euler angles and their time derivatives from a quaternion and body rates
-    (see :func:`euler_rates`, whose lines are repeated here rather than called: most
-    controllers call this on every tick)."""
-    w, x, y, z = attitude_q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    sin_pitch = 2.0 * (w * y - z * x)
-    pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    # euler_rates(roll, pitch, body_rate_rad_s)
-    p, q, r = body_rate_rad_s
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = math.sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return (roll, pitch, yaw), (p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
-
-
 def euler_angles_of_axes(b1: Vec3, b2: Vec3, b3: Vec3) -> Vec3:
     """Z-Y-X Euler angles of the rotation whose columns are the body axes ``b1, b2, b3``."""
     sin_pitch = -b1[2]
     pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     return (math.atan2(b2[2], b3[2]), pitch, math.atan2(b1[1], b1[0]))
-
-
-def euler_rates(roll: float, pitch: float, body_rate_rad_s: Vec3) -> Vec3:
-    """Z-Y-X Euler-angle rates from body rates.
-
-    ``phi' = p + (q sin phi + r cos phi) tan theta``, ``theta' = q cos phi - r sin phi``,
-    ``psi' = (q sin phi + r cos phi) / cos theta`` (singular at pitch +-90 deg, where the
-    cosine is floored to keep the result finite).
-    """
-    p, q, r = body_rate_rad_s
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = math.sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return (p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
 
 
 def jerk_body_rates(

@@ -29,7 +29,7 @@ from math import asin, atan2, cos, sin, sqrt
 
 import numpy as np
 
-from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
+from flightctl.core.kernels import euler_rates, quat_to_euler, quat_to_matrix, wrap_pi
 from flightctl.models.riccati import dlqr_gain, lqr_gain, well_posed_state_weights
 from flightctl.models.dynamics import hover_linearization
 from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_new
@@ -98,8 +98,8 @@ def flat_reference_state(
     """The flat reference state of one reference: ``(|F|, b3_z, roll, pitch, yaw, roll',
     pitch', yaw', b3_x, b3_y)`` (``b3`` the thrust axis, world frame).
 
-    The composition ``desired_axes -> jerk_body_rates -> euler_angles_of_axes ->
-    euler_rates`` (flightctl.controllers.base) written out in one pass, operation for
+    The composition ``desired_axes -> jerk_body_rates -> euler_angles_of_axes``
+    (flightctl.controllers.base) ``-> euler_rates`` written out in one pass, operation for
     operation, because it runs on every tick: in flight each tick brings a new reference
     acceleration. tests/test_speed_equivalence.py holds it to that composition.
     """
@@ -131,7 +131,7 @@ def flat_reference_state(
     pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     roll = atan2(b2z, b3z)
     yaw = atan2(b1y, b1x)
-    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    droll, dpitch, dyaw = euler_rates(roll, pitch, (p, q, r))
     return (f_norm, b3z, roll, pitch, yaw, droll, dpitch, dyaw, b3x, b3y)
 
 
@@ -158,8 +158,8 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
     """
     f_norm, cos_tilt_ref, roll_r, pitch_r, yaw_r, droll_r, dpitch_r, dyaw_r, b3x_r, b3y_r = flat_reference_state(
         k[_MASS], k[_GRAVITY], k[_MIN_FORCE_Z], (ax, ay, az), (jx, jy, jz), heading, yaw_rate)
-    roll, pitch, yaw = euler_angles(qw, qx, qy, qz)
-    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    roll, pitch, yaw = quat_to_euler((qw, qx, qy, qz))
+    droll, dpitch, dyaw = euler_rates(roll, pitch, (p, q, r))
     if has_position:
         ex, ey, ez = px - rx, py - ry, pz - rz
         norm = sqrt(ex * ex + ey * ey + ez * ez)
@@ -226,7 +226,7 @@ def lqr_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, has_position, rx
     # The linear model's thrust acts vertically. Keep its vertical part as the vehicle
     # tilts (T / cos tilt, as seed 000 eq. 1), fading to zero thrust past 90 degrees so an
     # inverted vehicle rights itself instead of driving itself down.
-    cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+    cos_tilt = quat_to_matrix((qw, qx, qy, qz))[2][2]  # the body z axis's vertical part
     if cos_tilt > 0.0:
         cos_tilt_sq, floor_sq = cos_tilt * cos_tilt, k[_COS_TILT_MAX_SQ]
         tilt_gain = cos_tilt_ref * cos_tilt / (floor_sq if floor_sq > cos_tilt_sq else cos_tilt_sq)

@@ -39,7 +39,7 @@ from math import asin, atan, cos, sin, sqrt
 
 import numpy as np
 
-from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
+from flightctl.core.kernels import euler_rates, quat_to_euler, quat_to_matrix, wrap_pi
 from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_new
 from flightctl.core.airframe import Airframe
 from flightctl.core.jit import kernel
@@ -121,14 +121,12 @@ def luukkonen_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz
     the tick was 3-6 us, most of it bytecodes around two dozen float operations and math
     calls; tests/test_core_speed.py holds it to its source interpreted, to the bit."""
     m, g = k[_MASS], k[_GRAVITY]
-    roll, pitch, yaw = euler_angles(qw, qx, qy, qz)
-    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    roll, pitch, yaw = quat_to_euler((qw, qx, qy, qz))
+    droll, dpitch, dyaw = euler_rates(roll, pitch, (p, q, r))
     # The body z axis in the world frame, (S_theta C_psi C_phi + S_psi S_phi,
     # S_theta S_psi C_phi - C_psi S_phi, C_theta C_phi): the third column of R(q), read
     # from the quaternion rather than through six sines and cosines of the Euler angles.
-    b3x = 2.0 * (qx * qz + qw * qy)
-    b3y = 2.0 * (qy * qz - qw * qx)
-    b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+    (_, _, b3x), (_, _, b3y), (_, _, b3z) = quat_to_matrix((qw, qx, qy, qz))
     kp, kd, kdd = _KP, _KD, _KDD
     if k[_HOVER] != 0.0:
         dz = k[kd + 2] * (rvz - vz) + k[kp + 2] * (rz - pz)

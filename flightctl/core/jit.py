@@ -4,7 +4,13 @@ The plant's RK4 step is about 170 floating-point lines. Interpreted by CPython 3
 12-24 us here (2800 bytecodes, most of the simulator's time in a lockstep exchange); compiled
 by numba it is a few hundred nanoseconds plus the call. The functions stay plain Python over
 floats and float64 arrays, so they read as the math they are, and ``fn.py_func`` is the same
-source run by the interpreter (tests hold the two to the bit).
+source run by the interpreter (tests/test_core_speed.py holds the two to the bit).
+
+One source per formula: a formula that both interpreted and compiled code use is one plain
+function, and its compiled form is that function compiled (``kernel(signature)(fn)``, as in
+:mod:`flightctl.core.kernels`), never a second copy. Interpreted code calls the function,
+or the compiled form where a call into it costs less than the interpreted lines (a call
+pays for numba's dispatch and for unboxing each tuple argument).
 
 :func:`kernel` compiles for one explicit signature, so the machine code is built (or loaded
 from numba's on-disk cache in ``__pycache__``) at import rather than at a first call in

@@ -14,6 +14,13 @@ MAVLink's NED/FRD appears only in :mod:`flightctl.frames` at the wire edge.
 
 Plain tuples of floats are used instead of numpy: at these sizes (3-vectors, 3x3 matrices)
 Python float arithmetic is an order of magnitude faster than numpy's per-call overhead.
+
+These functions are also the source of their compiled forms: :mod:`flightctl.core.kernels`
+compiles :func:`quat_to_matrix`, :func:`quat_to_euler`, :func:`euler_rates` and
+:func:`wrap_pi` for the numba kernels (the plant's step, the compiled controller ticks), so
+each formula is written once. Those must stay within what numba compiles (floats, tuples,
+``math``), and this module imports no numba: a caller that needs only the math does not load
+the compiler.
 """
 
 from __future__ import annotations
@@ -100,13 +107,31 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Quat:
 
 
 def quat_to_euler(q: Quat) -> Vec3:
-    """Z-Y-X Euler angles ``(roll, pitch, yaw)`` in radians; pitch is clamped at +-90 deg."""
+    """Z-Y-X Euler angles ``(roll, pitch, yaw)`` in radians; pitch is clamped at +-90 deg
+    (a NaN stays NaN)."""
     w, x, y, z = q
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     sin_pitch = 2.0 * (w * y - z * x)
-    pitch = math.asin(max(-1.0, min(1.0, sin_pitch)))
+    pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return (roll, pitch, yaw)
+
+
+def euler_rates(roll: float, pitch: float, body_rate_rad_s: Vec3) -> Vec3:
+    """Z-Y-X Euler-angle rates from body rates.
+
+    ``phi' = p + (q sin phi + r cos phi) tan theta``, ``theta' = q cos phi - r sin phi``,
+    ``psi' = (q sin phi + r cos phi) / cos theta`` (singular at pitch +-90 deg, where the
+    cosine is floored to keep the result finite).
+    """
+    p, q, r = body_rate_rad_s
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = math.cos(pitch)
+    if -1e-6 < cp < 1e-6:
+        cp = 1e-6 if cp >= 0.0 else -1e-6
+    tp = math.sin(pitch) / cp
+    qs_rc = q * sr + r * cr
+    return (p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
 
 
 def rotate(q: Quat, v: Vec3) -> Vec3:
