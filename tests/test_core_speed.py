@@ -16,6 +16,7 @@ import random
 import numpy as np
 import pytest
 
+from flightctl.controllers import kernels as controller_kernels
 from flightctl.core import kernels as core_kernels
 from flightctl.core.airframe import Airframe
 from flightctl.core.types import AttitudeTarget, MotorCommand, Reference, VehicleState, Wrench, fast_new
@@ -51,6 +52,14 @@ def _vec(rnd: random.Random, scale: float) -> tuple[float, float, float]:
     return tuple(rnd.uniform(-scale, scale) for _ in range(3))
 
 
+def _force(rnd: random.Random) -> tuple[float, float, float]:
+    return (rnd.uniform(-0.5, 0.5), rnd.uniform(-0.5, 0.5), rnd.uniform(0.01, 0.6))
+
+
+def _axes(rnd: random.Random) -> tuple:
+    return _interpreted(controller_kernels.desired_axes)(*_force(rnd), rnd.uniform(-4, 4))
+
+
 # (kernel, arguments for the i-th draw)
 FORMULAS = {
     "quat_to_matrix": (core_kernels.quat_to_matrix, lambda rnd, i: (_unit_quaternion(rnd, i),)),
@@ -60,6 +69,11 @@ FORMULAS = {
         else rnd.uniform(-1.6, 1.6), _vec(rnd, 10.0))),
     "euler_angles_and_rates": (core_kernels.euler_angles_and_rates,
                                lambda rnd, i: (_unit_quaternion(rnd, i), _vec(rnd, 10.0))),
+    "desired_axes": (controller_kernels.desired_axes, lambda rnd, i: (
+        *_force(rnd), 0.0 if i % 10 == 0 else -0.0 if i % 10 == 1 else rnd.uniform(-4, 4))),
+    "jerk_body_rates": (controller_kernels.jerk_body_rates, lambda rnd, i: (
+        _vec(rnd, 20.0), rnd.uniform(-2, 2), *_axes(rnd)[:3], rnd.uniform(0.01, 1.0), 0.03)),
+    "euler_angles_of_axes": (controller_kernels.euler_angles_of_axes, lambda rnd, i: _axes(rnd)[:3]),
 }
 
 
@@ -82,26 +96,15 @@ def test_the_compiled_angle_wrap_is_its_source_interpreted():
         _same(wrap_pi(a), _interpreted(wrap_pi)(a))
 
 
-@pytest.mark.parametrize("yaw_rad", [0.0, -0.0])
-def test_lqr_flat_reference_at_yaw_zero_is_the_composition_of_the_shared_helpers(yaw_rad):
-    from flightctl.controllers.base import desired_axes, euler_angles_of_axes, jerk_body_rates
+def test_lqr_flat_reference_compiled_is_its_source_interpreted():
     from flightctl.controllers.lqr import flat_reference_state
-    from flightctl.core.rotation import euler_rates
 
-    # The skipped cos(0) and sin(0); tests/test_speed_equivalence.py checks random yaws.
     m, g = 0.030, 9.81
-    min_force_z_n = 0.1 * m * g
     rnd = random.Random(12)
-    for _ in range(2000):
-        acceleration = tuple(rnd.uniform(-12.0, 12.0) for _ in range(3))
-        jerk = tuple(rnd.uniform(-20.0, 20.0) for _ in range(3))
-        yaw_rate = rnd.uniform(-2.0, 2.0)
-        fz = max(m * (acceleration[2] + g), min_force_z_n)
-        b1, b2, b3, f_norm = desired_axes(m * acceleration[0], m * acceleration[1], fz, yaw_rad)
-        rates = jerk_body_rates(jerk, yaw_rate, b1, b2, b3, f_norm, m)
-        angles = euler_angles_of_axes(b1, b2, b3)
-        expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates), b3[0], b3[1])
-        assert flat_reference_state(m, g, min_force_z_n, acceleration, jerk, yaw_rad, yaw_rate) == expected
+    for i in range(N):
+        args = (m, g, 0.1 * m * g, _vec(rnd, 12.0), _vec(rnd, 20.0), 0.0 if i % 5 == 0 else rnd.uniform(-4, 4),
+                rnd.uniform(-2.0, 2.0))  # az < -g at times: the thrust floor is exercised
+        _same(flat_reference_state(*args), _interpreted(flat_reference_state)(*args))
 
 
 @pytest.mark.parametrize(("layout", "inertia", "drag", "wind"), [

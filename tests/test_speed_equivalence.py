@@ -21,9 +21,9 @@ from dataclasses import dataclass
 import pytest
 
 from flightctl.controllers import make_controller
-from flightctl.controllers.base import desired_axes, euler_angles_and_rates, euler_angles_of_axes, jerk_body_rates
+from flightctl.controllers.base import euler_angles_and_rates
 from flightctl.controllers.integral import IntegralAction
-from flightctl.controllers.lqr import LQR, flat_reference_state
+from flightctl.controllers.lqr import LQR
 from flightctl.controllers.luukkonen import LuukkonenGains, LuukkonenPD
 from flightctl.sim.flight import fly
 from flightctl.params import load_setup
@@ -32,7 +32,7 @@ from flightctl.controllers.motor_lag import MotorLagCompensator
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
 from sim_bridge.plant import ExitStatus, Quadrotor, SafetyLimits, Wind
-from flightctl.core.rotation import euler_rates, quat_to_matrix, wrap_pi
+from flightctl.core.rotation import quat_to_matrix, wrap_pi
 
 # The rewrite reorders a few float operations (inertia divided out once, the quaternion's
 # 1/2 moved into the step sizes, the body z axis read from the quaternion in luukkonen-pd):
@@ -429,22 +429,6 @@ def random_states_and_references(n: int, seed: int):
             rnd.uniform(-2, 2),
         )
         yield 0.002 * i, state, reference
-
-
-def test_lqr_flat_reference_state_is_the_composition_of_the_shared_helpers():
-    airframe = pinned_airframe()
-    m, g = airframe.mass_kg, airframe.gravity_m_s2
-    min_force_z_n = 0.1 * m * g
-    for _, _, ref in random_states_and_references(2000, seed=2):
-        ax, ay, az = ref.acceleration_m_s2
-        fz = max(m * (az + g), min_force_z_n)  # az < -g somewhere here: the floor is exercised
-        b1, b2, b3, f_norm = desired_axes(m * ax, m * ay, fz, ref.yaw_rad)
-        rates = jerk_body_rates(ref.jerk_m_s3, ref.yaw_rate_rad_s, b1, b2, b3, f_norm, m)
-        angles = euler_angles_of_axes(b1, b2, b3)
-        expected = (f_norm, b3[2], *angles, *euler_rates(angles[0], angles[1], rates), b3[0], b3[1])
-        got = flat_reference_state(m, g, min_force_z_n, ref.acceleration_m_s2, ref.jerk_m_s3, ref.yaw_rad,
-                                    ref.yaw_rate_rad_s)
-        assert got == expected  # written out operation for operation: equal to the bit
 
 
 def make_lqr(airframe: Airframe) -> LQR:

@@ -5,6 +5,10 @@ Every controller is a plain object with ``update(t_s, state, reference) -> Wrenc
 (position) loop on an integer divider of that rate, Crazyflie style, keyed to ``t_s`` so a
 run is deterministic; it may offer ``new_setpoint()``, which the MAVLink service calls when
 an offboard setpoint arrives, to run that loop at the next tick. Nothing here does I/O.
+
+:func:`desired_axes`, :func:`jerk_body_rates` and :func:`euler_angles_of_axes` are also the
+source of their compiled forms (:mod:`flightctl.controllers.kernels`, for the LQR's compiled
+tick), so they must stay within what numba compiles: floats, tuples, ``math``.
 """
 
 from __future__ import annotations
@@ -93,7 +97,9 @@ def desired_axes(force_x: float, force_y: float, force_z: float, yaw_rad: float)
     """
     norm = math.sqrt(force_x * force_x + force_y * force_y + force_z * force_z)
     b3x, b3y, b3z = force_x / norm, force_y / norm, force_z / norm
-    cx, cy = math.cos(yaw_rad), math.sin(yaw_rad)
+    # cos 0 and sin 0 are 1 and 0 exactly: skipped at yaw 0 (most references), which also
+    # takes a yaw of -0.0 as +0.0
+    cx, cy = (math.cos(yaw_rad), math.sin(yaw_rad)) if yaw_rad else (1.0, 0.0)
     b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
     n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2

@@ -29,6 +29,7 @@ from math import asin, atan2, cos, sin, sqrt
 
 import numpy as np
 
+from flightctl.controllers.kernels import desired_axes, euler_angles_of_axes, jerk_body_rates
 from flightctl.core.kernels import euler_rates, quat_to_euler, quat_to_matrix, wrap_pi
 from flightctl.models.riccati import dlqr_gain, lqr_gain, well_posed_state_weights
 from flightctl.models.dynamics import hover_linearization
@@ -96,43 +97,19 @@ def flat_reference_state(
     mass_kg, gravity_m_s2, min_force_z_n, acceleration_m_s2, jerk_m_s3, yaw_rad, yaw_rate_rad_s,
 ):
     """The flat reference state of one reference: ``(|F|, b3_z, roll, pitch, yaw, roll',
-    pitch', yaw', b3_x, b3_y)`` (``b3`` the thrust axis, world frame).
-
-    The composition ``desired_axes -> jerk_body_rates -> euler_angles_of_axes``
-    (flightctl.controllers.base) ``-> euler_rates`` written out in one pass, operation for
-    operation, because it runs on every tick: in flight each tick brings a new reference
-    acceleration. tests/test_speed_equivalence.py holds it to that composition.
-    """
+    pitch', yaw', b3_x, b3_y)`` (``b3`` the thrust axis, world frame): ``desired_axes ->
+    jerk_body_rates -> euler_angles_of_axes`` (flightctl.controllers.base) ``-> euler_rates``
+    (flightctl.core.rotation), compiled, with the force's vertical part at least
+    ``min_force_z_n``."""
     m = mass_kg
     ax, ay, az = acceleration_m_s2
-    fx, fy, fz = m * ax, m * ay, m * (az + gravity_m_s2)
+    fz = m * (az + gravity_m_s2)
     fz = min_force_z_n if min_force_z_n > fz else fz  # max(fz, min_force_z_n)
-    # desired_axes: b3 along F, b2 = b3 x heading (normalised), b1 = b2 x b3
-    f_norm = sqrt(fx * fx + fy * fy + fz * fz)
-    b3x, b3y, b3z = fx / f_norm, fy / f_norm, fz / f_norm
-    # (cos 0 and sin 0 are 1 and 0 exactly; skipped, so a yaw of -0.0 gives +0.0 as before)
-    cx, cy = (cos(yaw_rad), sin(yaw_rad)) if yaw_rad else (1.0, 0.0)
-    b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
-    n2 = sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
-    b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
-    b1x = b2y * b3z - b2z * b3y
-    b1y = b2z * b3x - b2x * b3z
-    b1z = b2x * b3y - b2y * b3x
-    # jerk_body_rates: h = m/|F| (j - (b3.j) b3); p = -h.b2, q = h.b1, r = yaw' b3_z
-    jx, jy, jz = jerk_m_s3
-    scale = m / f_norm
-    dot = jx * b3x + jy * b3y + jz * b3z
-    hx, hy, hz = scale * (jx - dot * b3x), scale * (jy - dot * b3y), scale * (jz - dot * b3z)
-    p = -(hx * b2x + hy * b2y + hz * b2z)
-    q = hx * b1x + hy * b1y + hz * b1z
-    r = yaw_rate_rad_s * b3z
-    # euler_angles_of_axes: Z-Y-X angles of [b1 b2 b3]
-    sin_pitch = -b1z
-    pitch = asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-    roll = atan2(b2z, b3z)
-    yaw = atan2(b1y, b1x)
-    droll, dpitch, dyaw = euler_rates(roll, pitch, (p, q, r))
-    return (f_norm, b3z, roll, pitch, yaw, droll, dpitch, dyaw, b3x, b3y)
+    b1, b2, b3, f_norm = desired_axes(m * ax, m * ay, fz, yaw_rad)
+    body_rates = jerk_body_rates(jerk_m_s3, yaw_rate_rad_s, b1, b2, b3, f_norm, m)
+    roll, pitch, yaw = euler_angles_of_axes(b1, b2, b3)
+    droll, dpitch, dyaw = euler_rates(roll, pitch, body_rates)
+    return (f_norm, b3[2], roll, pitch, yaw, droll, dpitch, dyaw, b3[0], b3[1])
 
 
 # lqr_wrench's constants, one float64 array: these scalars, then the 12 block gains (zeros
