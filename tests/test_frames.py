@@ -14,7 +14,7 @@ from flightctl.core.frames import (
     yaw_enu_from_ned,
     yaw_ned_from_enu,
 )
-from flightctl.core.rotation import quat_from_euler, quat_to_euler, quat_to_matrix
+from flightctl.core.rotation import quat_from_euler, quat_multiply, quat_to_euler, quat_to_matrix
 
 TOL = 1e-12  # exact 180-degree rotations: only rounding
 
@@ -64,10 +64,14 @@ def test_yaw_maps_are_inverse():
         assert yaw_enu_from_ned(yaw_ned_from_enu(yaw)) == pytest.approx(yaw, abs=1e-12)
 
 
-def test_the_written_out_attitude_swap_is_both_maps_to_the_bit():
-    """swap_attitude (the per-step fast paths of sim_bridge.sensors and flightctl.service.edge)
-    against the quaternion products it writes out, on random attitudes of both signs."""
+def test_the_attitude_swap_is_the_quaternion_products_it_writes_out():
+    """swap_attitude (both attitude maps; compiled for the sensor step) against
+    ``q_ENU_NED q q_FLU_FRD`` computed with quaternion products, on random attitudes of both
+    signs; equal to the bit (a zero may differ in sign)."""
+    s = math.sqrt(0.5)
     rng = np.random.default_rng(5)
     for q in rng.normal(size=(2000, 4)):
         q = tuple(float(v) for v in q / np.linalg.norm(q))
-        assert swap_attitude(*q) == attitude_ned_from_enu(q) == attitude_enu_from_ned(q)
+        p = quat_multiply(quat_multiply((0.0, s, s, 0.0), q), (0.0, 1.0, 0.0, 0.0))
+        p = p if p[0] >= 0.0 else (-p[0], -p[1], -p[2], -p[3])
+        assert swap_attitude(*q) == attitude_ned_from_enu(q) == attitude_enu_from_ned(q) == p

@@ -19,12 +19,13 @@ from __future__ import annotations
 import math
 
 from flightctl.core.jit import kernel
-from flightctl.core.rotation import Quat, Vec3, quat_multiply, wrap_pi
+from flightctl.core.rotation import Quat, Vec3, wrap_pi
 
 _S = math.sqrt(0.5)
-# Rotation taking NED coordinates to ENU: 180 deg about the axis (1, 1, 0)/sqrt(2).
+# The attitude map is q_ENU_NED q q_FLU_FRD, with these (swap_attitude writes the products out):
+# rotation taking NED coordinates to ENU: 180 deg about the axis (1, 1, 0)/sqrt(2);
 _Q_ENU_NED: Quat = (0.0, _S, _S, 0.0)
-# Rotation taking FRD coordinates to FLU (and back): 180 deg about x.
+# rotation taking FRD coordinates to FLU (and back): 180 deg about x.
 _Q_FLU_FRD: Quat = (0.0, 1.0, 0.0, 0.0)
 
 
@@ -38,28 +39,26 @@ def body_vector(v: Vec3) -> Vec3:
     return (v[0], -v[1], -v[2])
 
 
+@kernel("UniTuple(float64, 4)(float64, float64, float64, float64)")
+def swap_attitude(w: float, x: float, y: float, z: float) -> Quat:
+    """The attitude's change of frame, either way (the map is an involution), with w >= 0:
+    ``q_ENU_NED q q_FLU_FRD`` (module docstring), which is a fixed signed permutation of the
+    components times 1/sqrt(2), written so (tests/test_frames.py holds it to the products).
+    Compiled, since the simulator's compiled sensor step calls it; the interpreted callers
+    call it compiled too, which costs about a third of the two products interpreted."""
+    a = _S
+    qw, qx, qy, qz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
+    return (qw, qx, qy, qz) if qw >= 0.0 else (-qw, -qx, -qy, -qz)
+
+
 def attitude_ned_from_enu(q_enu_flu: Quat) -> Quat:
     """``q_ned_frd`` (FRD body to NED world) from ``q_enu_flu``, with w >= 0."""
-    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_enu_flu), _Q_FLU_FRD)
-    return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+    return swap_attitude(q_enu_flu[0], q_enu_flu[1], q_enu_flu[2], q_enu_flu[3])
 
 
 def attitude_enu_from_ned(q_ned_frd: Quat) -> Quat:
     """``q_enu_flu`` (FLU body to ENU world) from ``q_ned_frd``, with w >= 0."""
-    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_ned_frd), _Q_FLU_FRD)
-    return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
-
-
-@kernel("UniTuple(float64, 4)(float64, float64, float64, float64)")
-def swap_attitude(w: float, x: float, y: float, z: float) -> Quat:
-    """:func:`attitude_ned_from_enu` (and ``_enu_from_ned``, the same map) written out for the
-    per-step fast paths: ``q_ENU_NED q q_FLU_FRD`` is a fixed signed permutation of the
-    components, times 1/sqrt(2); the same result to the bit (tests/test_frames.py). Compiled,
-    since the simulator's compiled sensor step calls it (a call from Python costs about the
-    same as the interpreted body)."""
-    a = _S
-    qw, qx, qy, qz = -a * w - a * z, -a * x - a * y, a * y - a * x, a * z - a * w
-    return (qw, qx, qy, qz) if qw >= 0.0 else (-qw, -qx, -qy, -qz)
+    return swap_attitude(q_ned_frd[0], q_ned_frd[1], q_ned_frd[2], q_ned_frd[3])
 
 
 def yaw_ned_from_enu(yaw_enu_rad: float) -> float:
