@@ -23,6 +23,8 @@ import numpy as np
 
 from flightctl.core.airframe import Airframe
 from flightctl.core.jit import kernel
+from flightctl.core import rotation
+from flightctl.core.kernels import quat_to_euler, quat_to_matrix
 from flightctl.core.rotation import IDENTITY_Q, Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
@@ -112,9 +114,7 @@ def rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust_m_s2, alpha_x, alpha_
     and body rates: the body z axis (third column of R(q)), the acceleration along it less
     gravity (and linear drag against the wind), 2 q' = q * (0, w), and Euler's equations
     divided by the inertia (``k``: :meth:`Quadrotor._airframe_constants`)."""
-    b3x = 2.0 * (qx * qz + qw * qy)
-    b3y = 2.0 * (qy * qz - qw * qx)
-    b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+    (_, _, b3x), (_, _, b3y), (_, _, b3z) = quat_to_matrix((qw, qx, qy, qz))
     ax, ay, az = thrust_m_s2 * b3x, thrust_m_s2 * b3y, thrust_m_s2 * b3z - k[_G]
     if k[_DRAG] != 0.0:  # linear drag against the air (skipped when off: it would add zeros)
         drag_per_mass = k[_DRAG_PER_MASS]
@@ -214,13 +214,7 @@ def specific_force(x, on_ground, wind_x, wind_y, wind_z, k):
     thrust at ``x[21]``): the non-gravitational force per mass in the body frame (m/s^2), the
     floor's push (exactly the weight) while resting on it, else thrust and drag against the
     wind (m/s)."""
-    w, qx, qy, qz = x[6], x[7], x[8], x[9]
-    xx, yy, zz = qx * qx, qy * qy, qz * qz
-    xy, xz, yz = qx * qy, qx * qz, qy * qz
-    wx, wy, wz = w * qx, w * qy, w * qz
-    r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)  # R(q) by rows, as quat_to_matrix
-    r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
-    r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = quat_to_matrix((x[6], x[7], x[8], x[9]))
     if on_ground:  # the floor pushes up with exactly the weight
         g = k[_G]
         return r20 * g, r21 * g, r22 * g
@@ -242,25 +236,29 @@ _GROUND_Z, _HAS_GROUND, _WEIGHT, _FLY_AWAY_D2, _FLY_AWAY_V2, _OVER_SPIN2 = 0, 1,
 @kernel("UniTuple(int64, 3)(float64[::1], float64, float64, float64, float64, float64[::1], float64[::1], int64,"
         " float64[::1])")
 def run_steps(x, c1, c2, c3, c4, k, air, n, bounds):
-    """Up to ``n`` steps of :meth:`Quadrotor.step` under held commands, compiled: the RK4 step,
-    the floor and the safety limits, in place on ``x``. ``bounds`` holds the floor and the
-    squared limits (:meth:`Quadrotor._bounds`); ``air`` is used as it is (still air only).
+    """Up to ``n`` steps under held commands (:meth:`Quadrotor.step` is one of them), in place
+    on ``x``: the RK4 step (:func:`rk4_step`), the floor, then the safety limits, checked on the
+    state as stored. ``bounds`` holds the floor and the squared limits
+    (:meth:`Quadrotor._bounds`); ``air`` is used as it is (the same wind for every step).
     Returns ``(steps taken, exit code, on the ground after the last completed step)``,
     stopping at the first step that ends non-``RUNNING`` (counted; a non-finite step leaves
-    ``x`` as it was)."""
+    ``x`` as it was).
+
+    The floor is inelastic: no sinking; while the thrust's vertical part cannot lift the
+    weight, the vehicle rests, standing level on its legs (yaw kept) and motionless (friction
+    stops sliding and the contact any rotation). It lifts off once that exceeds the weight."""
     on_ground = 0
     for i in range(n):
         if not rk4_step(x, c1, c2, c3, c4, k, air):
             return i + 1, 1, on_ground
         on_ground = 0
-        if bounds[_HAS_GROUND] != 0.0 and x[2] <= bounds[_GROUND_Z]:  # Quadrotor._ground_contact
+        if bounds[_HAS_GROUND] != 0.0 and x[2] <= bounds[_GROUND_Z]:
             x[2] = bounds[_GROUND_Z]
             if x[5] < 0.0:
                 x[5] = 0.0
-            qw, qx, qy, qz = x[6], x[7], x[8], x[9]
-            lift_n = x[_THRUST_END] * (1.0 - 2.0 * (qx * qx + qy * qy))
-            if lift_n < bounds[_WEIGHT]:
-                yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+            cos_tilt = quat_to_matrix((x[6], x[7], x[8], x[9]))[2][2]  # the body z axis's vertical part
+            if x[_THRUST_END] * cos_tilt < bounds[_WEIGHT]:  # thrust cannot lift: at rest, level, yaw kept
+                yaw = quat_to_euler((x[6], x[7], x[8], x[9]))[2]
                 x[6], x[7], x[8], x[9] = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
                 x[3] = x[4] = x[5] = 0.0
                 x[10] = x[11] = x[12] = 0.0
@@ -342,13 +340,10 @@ class Quadrotor:
     @limits.setter
     def limits(self, limits: SafetyLimits) -> None:
         self._limits = limits
-        # step() compares squared norms, so it never takes a square root or a power.
-        self._fly_away_distance2 = limits.fly_away_distance_m**2
-        self._fly_away_speed2 = limits.fly_away_speed_m_s**2
-        self._over_spin2 = limits.over_spin_rad_s**2
+        # run_steps compares squared norms, so it never takes a square root or a power.
         floor = self._ground_z_m
         self._bounds[:] = (0.0 if floor is None else floor, floor is not None, self.airframe.weight_n,
-                           self._fly_away_distance2, self._fly_away_speed2, self._over_spin2)
+                           limits.fly_away_distance_m**2, limits.fly_away_speed_m_s**2, limits.over_spin_rad_s**2)
 
     # -- state -----------------------------------------------------------------------------
 
@@ -374,7 +369,7 @@ class Quadrotor:
         self._x[_THRUST_END] = self._thrust_n
         # What the rotors produce at the start of the next step; step() keeps it from its end.
         self._x[_START_WRENCH] = rotor_wrench(*self._s[13:17], self._k)[1:]
-        lift_n = self._thrust_n * (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
+        lift_n = self._thrust_n * rotation.quat_to_matrix(q)[2][2]  # the thrust's vertical part, as in run_steps
         self._on_ground = (
             self.ground_z_m is not None and self._s[2] <= self.ground_z_m and lift_n < self.airframe.weight_n
         )
@@ -453,36 +448,17 @@ class Quadrotor:
 
         The rotor speeds obey a linear first-order lag under a held command, so they are
         advanced exactly (``w(t) = c + (w0 - c) exp(-t / tau)``) and fed to the classical
-        RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h`` (:func:`rk4_step`).
+        RK4 stages of the rigid body at ``t``, ``t + h/2`` and ``t + h`` (:func:`rk4_step`);
+        then the floor and the safety limits (:func:`run_steps`, for one step).
         """
         if self.status is not _RUNNING:
             return self.status
         c1, c2, c3, c4 = rotor_speed_cmd_rad_s
-        x = self._x
         if self._air_moves:  # drag against a wind that may change: at t, t + h/2 and t + h
             t, h, wind = self.t_s, self.dt_s, self.wind
             self._air[:] = (*wind.velocity_m_s(t), *wind.velocity_m_s(t + 0.5 * h), *wind.velocity_m_s(t + h))
-        if not rk4_step(x, c1, c2, c3, c4, self._k, self._air):
-            self.status = ExitStatus.NONFINITE
-            return self.status
-        s = x.tolist()
-        self._thrust_n = s[_THRUST_END]
-        del s[_STATE_SIZE:]
-        self._steps += 1
-        self.t_s = self._t0_s + self._steps * self.dt_s
-        self._on_ground = False
-        if self.ground_z_m is not None and s[2] <= self.ground_z_m:
-            self._ground_contact(s)
-            x[:_STATE_SIZE] = s
-        self._s = s
-        # Safety limits, checked on the state as stored (after ground contact), against the
-        # squared thresholds the ``limits`` setter keeps.
-        if s[0] * s[0] + s[1] * s[1] + s[2] * s[2] > self._fly_away_distance2 or (
-            s[3] * s[3] + s[4] * s[4] + s[5] * s[5] > self._fly_away_speed2
-        ):
-            self.status = ExitStatus.FLY_AWAY
-        elif s[10] * s[10] + s[11] * s[11] + s[12] * s[12] > self._over_spin2:
-            self.status = ExitStatus.OVER_SPIN
+        taken, code, on_ground = run_steps(self._x, c1, c2, c3, c4, self._k, self._air, 1, self._bounds)
+        self.took_steps(taken, code, on_ground)
         return self.status
 
     def step_many(self, rotor_speed_cmd_rad_s: tuple[float, float, float, float] | list[float],
@@ -528,22 +504,3 @@ class Quadrotor:
             self._on_ground = on_ground == 1
         if code:
             self.status = _EXIT_CODES[code]
-
-    def _ground_contact(self, s: list[float]) -> None:
-        """Inelastic floor: no sinking; while thrust cannot lift, the vehicle rests.
-
-        Resting means standing level on its legs (yaw kept), motionless: friction stops
-        sliding and the contact stops any rotation. It lifts off once the vertical thrust
-        exceeds its weight.
-        """
-        s[2] = self.ground_z_m  # type: ignore[assignment]
-        if s[5] < 0.0:
-            s[5] = 0.0
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        lift_n = self._thrust_n * (1.0 - 2.0 * (qx * qx + qy * qy))
-        if lift_n < self.airframe.weight_n:
-            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            s[6], s[7], s[8], s[9] = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
-            s[3] = s[4] = s[5] = 0.0
-            s[10] = s[11] = s[12] = 0.0
-            self._on_ground = True
