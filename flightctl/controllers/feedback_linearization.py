@@ -106,6 +106,7 @@ import numpy as np
 
 from flightctl.core.types import Reference, VehicleState, Wrench
 from flightctl.core.airframe import Airframe
+from flightctl.core.rotation import wrap_pi
 
 #: Floor on cos(roll) in the yaw inversion (roll within ~84 deg of level stays exact).
 MIN_COS_ROLL = 0.1
@@ -436,7 +437,7 @@ class FeedbackLinearization:
 
         # Yaw, relative degree two: r' from psi''. Z-Y-X Euler angles straight from R:
         # s_theta = -R31, c_theta = |(R32, R33)|, (s_phi, c_phi) = (R32, R33) / c_theta, and
-        # the Euler rates of flightctl.controllers.base.euler_rates.
+        # the Euler rates of flightctl.core.rotation.euler_rates.
         sin_pitch = -c1z
         cos_pitch = math.sqrt(c2z * c2z + c3z * c3z)
         if cos_pitch < 1e-6:  # pitch +-90 deg: roll and yaw are not defined, keep finite
@@ -448,7 +449,7 @@ class FeedbackLinearization:
         pitch_rate = q * cos_roll - r * sin_roll
         yaw_rate = qs_rc / cos_pitch
         k0y, k1y = self._k_yaw
-        yaw_error = (math.atan2(c1y, c1x) - reference.yaw_rad + math.pi) % (2.0 * math.pi) - math.pi
+        yaw_error = wrap_pi(math.atan2(c1y, c1x) - reference.yaw_rad)
         yaw_accel = reference.yaw_accel_rad_s2 - k1y * (yaw_rate - reference.yaw_rate_rad_s) - k0y * yaw_error
         if cos_roll < MIN_COS_ROLL:  # near or past 90 deg of roll r' loses its hold on psi''
             cos_roll = MIN_COS_ROLL
