@@ -24,7 +24,7 @@ import numpy as np
 from flightctl.core.airframe import Airframe
 from flightctl.core.jit import kernel
 from flightctl.core import rotation
-from flightctl.core.kernels import quat_to_euler, quat_to_matrix
+from flightctl.core.kernels import quat_multiply, quat_to_euler, quat_to_matrix
 from flightctl.core.rotation import IDENTITY_Q, Quat, Vec3
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
@@ -121,12 +121,10 @@ def rigid_body(vx, vy, vz, qw, qx, qy, qz, p, q, r, thrust_m_s2, alpha_x, alpha_
         ax -= drag_per_mass * (vx - wind_x)
         ay -= drag_per_mass * (vy - wind_y)
         az -= drag_per_mass * (vz - wind_z)
+    dw, dx, dy, dz = quat_multiply((qw, qx, qy, qz), (0.0, p, q, r))
     return (
         ax, ay, az,
-        -(qx * p + qy * q + qz * r),
-        qw * p + qy * r - qz * q,
-        qw * q - qx * r + qz * p,
-        qw * r + qx * q - qy * p,
+        dw, dx, dy, dz,
         alpha_x - k[_GYRO_X] * q * r,
         alpha_y - k[_GYRO_Y] * p * r,
         alpha_z - k[_GYRO_Z] * p * q,

@@ -62,6 +62,8 @@ def _axes(rnd: random.Random) -> tuple:
 
 # (kernel, arguments for the i-th draw)
 FORMULAS = {
+    "quat_multiply": (core_kernels.quat_multiply, lambda rnd, i: (
+        _unit_quaternion(rnd, i), (0.0, *_vec(rnd, 10.0)) if i % 2 else _unit_quaternion(rnd, i + 1))),
     "quat_to_matrix": (core_kernels.quat_to_matrix, lambda rnd, i: (_unit_quaternion(rnd, i),)),
     "quat_to_euler": (core_kernels.quat_to_euler, lambda rnd, i: (_unit_quaternion(rnd, i),)),
     "euler_rates": (core_kernels.euler_rates, lambda rnd, i: (

@@ -15,6 +15,7 @@ from flightctl.core.jit import kernel
 _V3 = "UniTuple(float64, 3)"
 _V4 = "UniTuple(float64, 4)"
 
+quat_multiply = kernel(f"{_V4}({_V4}, {_V4})")(rotation.quat_multiply)
 quat_to_matrix = kernel(f"UniTuple({_V3}, 3)({_V4})")(rotation.quat_to_matrix)
 quat_to_euler = kernel(f"{_V3}({_V4})")(rotation.quat_to_euler)
 euler_rates = kernel(f"{_V3}(float64, float64, {_V3})")(rotation.euler_rates)

@@ -16,9 +16,9 @@ Plain tuples of floats are used instead of numpy: at these sizes (3-vectors, 3x3
 Python float arithmetic is an order of magnitude faster than numpy's per-call overhead.
 
 These functions are also the source of their compiled forms: :mod:`flightctl.core.kernels`
-compiles :func:`quat_to_matrix`, :func:`quat_to_euler`, :func:`euler_rates` and
-:func:`wrap_pi` for the numba kernels (the plant's step, the compiled controller ticks), so
-each formula is written once. Those must stay within what numba compiles (floats, tuples,
+compiles :func:`quat_multiply`, :func:`quat_to_matrix`, :func:`quat_to_euler`,
+:func:`euler_rates` and :func:`wrap_pi` for the numba kernels (the plant's step, the
+compiled controller ticks), so each formula is written once. Those must stay within what numba compiles (floats, tuples,
 ``math``), and this module imports no numba: a caller that needs only the math does not load
 the compiler.
 """
