@@ -5,6 +5,10 @@ Every controller is a plain object with ``update(t_s, state, reference) -> Wrenc
 (position) loop on an integer divider of that rate, Crazyflie style, keyed to ``t_s`` so a
 run is deterministic; it may offer ``new_setpoint()``, which the MAVLink service calls when
 an offboard setpoint arrives, to run that loop at the next tick. Nothing here does I/O.
+
+:func:`desired_axes`, :func:`jerk_body_rates` and :func:`euler_angles_of_axes` are also the
+source of their compiled forms (:mod:`flightctl.controllers.kernels`, for the LQR's compiled
+tick), so they must stay within what numba compiles: floats, tuples, ``math``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import math
 import numpy as np
 from typing import Protocol
 
+from flightctl.core.kernels import euler_angles_and_rates  # noqa: F401  (compiled: see its docstring)
 from flightctl.core.types import AttitudeTarget, Reference, VehicleState, Wrench
 from flightctl.core.rotation import Quat, Vec3, matrix_to_quat
 
@@ -92,7 +97,9 @@ def desired_axes(force_x: float, force_y: float, force_z: float, yaw_rad: float)
     """
     norm = math.sqrt(force_x * force_x + force_y * force_y + force_z * force_z)
     b3x, b3y, b3z = force_x / norm, force_y / norm, force_z / norm
-    cx, cy = math.cos(yaw_rad), math.sin(yaw_rad)
+    # cos 0 and sin 0 are 1 and 0 exactly: skipped at yaw 0 (most references), which also
+    # takes a yaw of -0.0 as +0.0
+    cx, cy = (math.cos(yaw_rad), math.sin(yaw_rad)) if yaw_rad else (1.0, 0.0)
     b2x, b2y, b2z = -b3z * cy, b3z * cx, b3x * cy - b3y * cx
     n2 = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
     b2x, b2y, b2z = b2x / n2, b2y / n2, b2z / n2
@@ -132,48 +139,11 @@ def limit_tilt(force_x: float, force_y: float, force_z: float, tilt_max_rad: flo
     return force_x, force_y, force_z, limited
 
 
-def euler_angles_and_rates(attitude_q: Quat, body_rate_rad_s: Vec3) -> tuple[Vec3, Vec3]:
-    """Z-Y-X Euler angles and their time derivatives from a quaternion and body rates
-    (see :func:`euler_rates`, whose lines are repeated here rather than called: most
-    controllers call this on every tick)."""
-    w, x, y, z = attitude_q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    sin_pitch = 2.0 * (w * y - z * x)
-    pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    # euler_rates(roll, pitch, body_rate_rad_s)
-    p, q, r = body_rate_rad_s
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = math.sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return (roll, pitch, yaw), (p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
-
-
 def euler_angles_of_axes(b1: Vec3, b2: Vec3, b3: Vec3) -> Vec3:
     """Z-Y-X Euler angles of the rotation whose columns are the body axes ``b1, b2, b3``."""
     sin_pitch = -b1[2]
     pitch = math.asin(-1.0 if sin_pitch < -1.0 else 1.0 if sin_pitch > 1.0 else sin_pitch)
     return (math.atan2(b2[2], b3[2]), pitch, math.atan2(b1[1], b1[0]))
-
-
-def euler_rates(roll: float, pitch: float, body_rate_rad_s: Vec3) -> Vec3:
-    """Z-Y-X Euler-angle rates from body rates.
-
-    ``phi' = p + (q sin phi + r cos phi) tan theta``, ``theta' = q cos phi - r sin phi``,
-    ``psi' = (q sin phi + r cos phi) / cos theta`` (singular at pitch +-90 deg, where the
-    cosine is floored to keep the result finite).
-    """
-    p, q, r = body_rate_rad_s
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
-    if -1e-6 < cp < 1e-6:
-        cp = 1e-6 if cp >= 0.0 else -1e-6
-    tp = math.sin(pitch) / cp
-    qs_rc = q * sr + r * cr
-    return (p + qs_rc * tp, q * cr - r * sr, qs_rc / cp)
 
 
 def jerk_body_rates(

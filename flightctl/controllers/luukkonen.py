@@ -26,7 +26,7 @@ the axes of the vehicle's own heading frame, so this ``phi_d, theta_d`` points t
 along ``d``. Computed with ``psi_d``, the tilt is turned by ``psi - psi_d`` while the yaw catches up.
 Hovering 0.36 m from its target and told to turn 178 deg, the controller first flew away (the
 offset grew to 0.53 m) because it pushed almost directly away from the target. With ``psi`` it
-never leaves the starting offset (tests/test_luukkonen.py).
+never leaves the starting offset (tests/unit/test_luukkonen.py).
 
 Euler rates feed the derivative terms, as in the paper; the desired Euler rates are zero.
 """
@@ -39,7 +39,7 @@ from math import asin, atan, cos, sin, sqrt
 
 import numpy as np
 
-from flightctl.controllers.kernels import euler_angles, euler_rates, wrap_pi
+from flightctl.core.kernels import euler_rates, quat_to_euler, quat_to_matrix, wrap_pi
 from flightctl.core.types import ZERO3, Reference, VehicleState, Wrench, fast_new
 from flightctl.core.airframe import Airframe
 from flightctl.core.jit import kernel
@@ -139,16 +139,14 @@ def luukkonen_wrench(px, py, pz, vx, vy, vz, qw, qx, qy, qz, p, q, r, rx, ry, rz
     body FLU) and the reference (position, velocity, acceleration, yaw, yaw rate), with the
     gains :class:`LuukkonenPD` lays out in ``k``. Compiled (flightctl.core.jit): interpreted,
     the tick was 3-6 us, most of it bytecodes around two dozen float operations and math
-    calls; tests/test_core_speed.py holds it to its source interpreted, to the bit."""
+    calls; tests/compiled/test_core_speed.py holds it to its source interpreted, to the bit."""
     m, g = k[_MASS], k[_GRAVITY]
-    roll, pitch, yaw = euler_angles(qw, qx, qy, qz)
-    droll, dpitch, dyaw = euler_rates(roll, pitch, p, q, r)
+    roll, pitch, yaw = quat_to_euler((qw, qx, qy, qz))
+    droll, dpitch, dyaw = euler_rates(roll, pitch, (p, q, r))
     # The body z axis in the world frame, (S_theta C_psi C_phi + S_psi S_phi,
     # S_theta S_psi C_phi - C_psi S_phi, C_theta C_phi): the third column of R(q), read
     # from the quaternion rather than through six sines and cosines of the Euler angles.
-    b3x = 2.0 * (qx * qz + qw * qy)
-    b3y = 2.0 * (qy * qz - qw * qx)
-    b3z = 1.0 - 2.0 * (qx * qx + qy * qy)
+    (_, _, b3x), (_, _, b3y), (_, _, b3z) = quat_to_matrix((qw, qx, qy, qz))
     kp, kd, kdd = _KP, _KD, _KDD
     if k[_HOVER] != 0.0:
         dz = k[kd + 2] * (rvz - vz) + k[kp + 2] * (rz - pz)
