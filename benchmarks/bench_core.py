@@ -44,15 +44,17 @@ MODULES = (("flightctl.sim.flight", "flightctl.flight"), ("flightctl.controllers
 FLOWN_TICKS = 6000  # the 12 s circle at 500 Hz
 
 
-def _import_first(names: tuple[str, ...]) -> types.ModuleType:
-    """The first of ``names`` that the tree has (a module's current name, then its older one)."""
-    for name in names[:-1]:
-        try:
+def _import_first(names: tuple[str, ...], root: Path | None) -> types.ModuleType:
+    """The first of ``names`` whose source the tree at ``root`` has (a module's current name,
+    then its older one); with no ``root``, the current name. Looked up as files, not by trying
+    the import: an editable install's finder would find a name the tree lacks in its own checkout."""
+    if root is None:
+        return importlib.import_module(names[0])
+    for name in names:
+        base = root.joinpath(*name.split("."))
+        if base.with_suffix(".py").is_file() or (base / "__init__.py").is_file():
             return importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if not name.startswith(str(exc.name)):
-                raise  # the module exists but something it imports does not
-    return importlib.import_module(names[-1])
+    raise ModuleNotFoundError(f"none of {', '.join(names)} in {root}")
 
 
 def load_tree(root: Path | None) -> types.SimpleNamespace:
@@ -63,7 +65,7 @@ def load_tree(root: Path | None) -> types.SimpleNamespace:
     if root is not None:
         sys.path.insert(0, str(root))
     try:
-        mods = {names[0]: _import_first(names) for names in MODULES}
+        mods = {names[0]: _import_first(names, root) for names in MODULES}
     finally:
         if root is not None:
             sys.path.remove(str(root))
