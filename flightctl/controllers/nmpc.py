@@ -46,7 +46,8 @@ assumed over the interval (zero-order hold).
 precomputed on the knot grid at start-up, as the LTV MPC's schedule. Without a trajectory
 (the service: setpoints whose future is unknown) each setpoint is held over the horizon, as
 the LTV MPC holds it (:meth:`NMPC._held_reference`). The service runs it in lockstep only:
-a solve (8-22 ms here) is longer than the real-time loop's 2 ms attitude period.
+a solve (several milliseconds to tens of them: docs/results.md, "NMPC") is longer than the
+real-time loop's 2 ms attitude period.
 """
 
 from __future__ import annotations

@@ -369,7 +369,7 @@ class TVLQR:
         yaw 0 turned by ``psi``: state and reference are turned into the reference's heading
         frame, where the operating point is the reference's roll, pitch and thrust alone.
         Gains are scheduled on a grid of those (``HELD_GRID_RAD``, ``HELD_GRID_THRUST`` of the
-        weight), each designed when it is first flown (a DARE, 1.2-3 ms here) and kept (at
+        weight), each designed when it is first flown (a DARE: milliseconds, docs/results.md) and kept (at
         most ``HELD_CACHE_SIZE``). By default the design runs here, on the tick that first
         flies the cell (that tick is late, once per grid point: fine in-process). With
         ``defer_held_designs`` (the service) this tick never designs: the cell is queued for

@@ -1,8 +1,8 @@
 """Numba's ahead-of-use compiler for the per-step math that runs thousands of times a second.
 
-The plant's RK4 step is about 170 floating-point lines. Interpreted by CPython 3.11 it cost
-12-24 us here (2800 bytecodes, most of the simulator's time in a lockstep exchange); compiled
-by numba it is a few hundred nanoseconds plus the call. The functions stay plain Python over
+The plant's RK4 step is about 170 floating-point lines. Interpreted by CPython 3.11 it costs
+tens of microseconds (2800 bytecodes, most of the simulator's time in a lockstep exchange);
+compiled by numba it is a few hundred nanoseconds plus the call (docs/results.md). The functions stay plain Python over
 floats and float64 arrays, so they read as the math they are, and ``fn.py_func`` is the same
 source run by the interpreter (tests/compiled/test_core_speed.py holds the two to the bit).
 
