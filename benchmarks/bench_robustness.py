@@ -10,7 +10,7 @@ Sobol points of the box (the same plants for every controller), then Nelder-Mead
 flights not lost, up to ``--refine-flights`` flights each. Printed (Markdown): per scenario, each controller's
 nominal figure, the worst over the box and where, the worst flight not lost and where, the lost count and the
 issue's target; the lost flights; and the smallest plant motor lag at which each controller is lost, from a
-sweep of 0.08-0.15 s (bisected down to the model's 0.005 s where it is lost at 0.08 s already).
+sweep of 0.08-0.15 s (bisected down to the model's own lag where it is lost at 0.08 s already).
 
 Every flight is a deterministic in-process simulation, so the tables are the same on any machine and for any
 ``--jobs``; only the wall times printed at the end are the machine's. With the defaults, all eight controllers

@@ -4,8 +4,8 @@ Scenarios (:data:`SCENARIOS`): hover from 0.5 m and 2 m initial offsets (seed 00
 perturbations, along the (1, -1, 1) diagonal), the circle helix with the constant-rate and
 the quintic profile and the diamond helix (seed 001), the DDP obstacle course (seed 002),
 and the robustness cases the seeds leave as future work, each on the constant-rate circle:
-a plant 20 % heavier than the controllers' model, plant motors with a 0.072 s time constant
-that the model does not know (it keeps its 0.005 s), and a 1-cosine gust.
+a plant 20 % heavier than the controllers' model, plant motors with a 0.005 s time constant
+that the model does not know (it keeps the published 0.072 s), and a 1-cosine gust.
 
 The model-mismatch section (issue 16): every controller, built from the default model, on
 plants anywhere in the box of :mod:`flightctl.sim.robustness`, found by a search over the box
@@ -85,10 +85,11 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("diamond", "Diamond helix (seed 001)", "diamond"),
     Scenario("obstacles", "DDP obstacle course (seed 002)", "obstacles"),
     Scenario("circle-mass+20%", "Circle helix, plant 20 % heavier than the model", "circle", plant_mass_scale=1.2),
-    # Until issue 16 this scenario set 0.072 s on the model and the plant alike, so it flew slow motors the
-    # controllers knew about and tested no mismatch; it now slows the plant's motors only.
-    Scenario("circle-tau0.072", "Circle helix, plant motor time constant 0.072 s, unknown to the model (0.005 s)",
-             "circle", plant_set={"motor_time_constant_s": 0.072}),
+    # The motor lag the model does not know: the model has the published Crazyflie's 0.072 s, the plant the
+    # 5 ms of a fast (Hummingbird-class) motor, the other end of the box. (Until issue 16 the scenario was
+    # "circle-tau0.072", setting 0.072 s on the model and the plant alike while the default was 0.005 s.)
+    Scenario("circle-tau0.005", "Circle helix, plant motor time constant 0.005 s, unknown to the model (0.072 s)",
+             "circle", plant_set={"motor_time_constant_s": 0.005}),
     # The default plant has no drag (the seeds model none), so wind needs some: 0.005 N per m/s,
     # the drag-study value of params/crazyflie.yaml; a 3 m/s gust then pushes with 5 % of the weight.
     Scenario("circle-gust", "Circle helix, 3 m/s 1-cosine gust along x at t = 3 s for 1 s, plant drag 0.005 N s/m",

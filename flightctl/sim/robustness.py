@@ -125,8 +125,8 @@ def plant_at(model: Airframe, u: Sequence[float], box: Sequence[Dimension] = BOX
 
 def unit_point(model: Airframe, plant: Airframe, box: Sequence[Dimension] = BOX) -> tuple[float, ...]:
     """Where ``plant`` lies in the unit cube of ``box`` around ``model`` (the inverse of :func:`plant_at`; a
-    tuple field is read by its first entry). The model's own point: τ at 0 (its 0.005 s is the box's lower end),
-    κ at 0.28, the rest at 0.5."""
+    tuple field is read by its first entry). The model's own point: τ at 0.96 (its 0.072 s is near the box's upper
+    end), κ at 0.28, the rest at 0.5."""
     return tuple(dim.unit(_field(model, dim.key), _field(plant, dim.key)) for dim in box)
 
 

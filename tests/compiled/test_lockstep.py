@@ -85,7 +85,10 @@ def test_the_compiled_exchange_is_the_stages_one_by_one(case):
         cfg = SimConfig(AIRFRAME, sensor_rate_hz=250.0, initial_position_m=(0.0, 0.0, 1.0))
     elif case == "low limits":  # plant exits part-way through an interval: put back, stepped on
         limits = SafetyLimits(fly_away_distance_m=1.3, fly_away_speed_m_s=1.5, over_spin_rad_s=4.0)
-        cfg = SimConfig(AIRFRAME, sensor_rate_hz=250.0, initial_position_m=(0.0, 0.0, 1.0))
+        # 5 ms motors follow the random commands closely enough to trip the limits several times
+        # in 1500 reads (the published 0.072 s smooths them into 2 exits)
+        cfg = SimConfig(AIRFRAME.replace(motor_time_constant_s=0.005), sensor_rate_hz=250.0,
+                        initial_position_m=(0.0, 0.0, 1.0))
     elif case == "drag in still air":
         cfg = SimConfig(AIRFRAME.replace(drag_coefficient_n_s_m=0.005), initial_position_m=(0.0, 0.0, 1.0))
     elif case == "gusts with drag":  # the air moves: the stages (no compiled exchange)

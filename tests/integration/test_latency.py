@@ -108,7 +108,9 @@ def arm_in_offboard(plant: FakePlant, send_setpoint) -> list[float]:
     assert c.command(400, 1).result == 0
     assert c.command(176, 1, 6, 0).result == 0
     controls = None
-    for _ in range(50):  # settle on the first setpoint
+    # Settle on the first setpoint: armed, the rotors spin up from rest through the model's 0.072 s
+    # motor (the lag compensator commands full speed for the first ~90 ms), then hold at hover.
+    for _ in range(300):
         controls = plant.step()
     # Without a new setpoint nothing changes: the measurement below can only see the setpoint.
     assert steps_until_change(plant, controls, limit=20) > 20

@@ -91,21 +91,31 @@ def test_a_body_rate_attitude_setpoint_turns_at_those_rates(stack):
 def test_an_acceleration_setpoint_accelerates_the_vehicle_at_that_rate(stack):
     """Acceleration only (PX4 accepts it; it was refused): 0.5 m/s^2 north, none up. No
     position or velocity is held on any axis, so the horizontal speed grows at 0.5 m/s^2
-    and the vertical speed stays where it was."""
+    and the vertical speed stays where it was. Nothing holds the height, so what the z
+    integral still carries from the take-off's climb (it is frozen, and applied, while no
+    position is set, as PX4's velocity integrator is) shows as a vertical acceleration: the
+    vehicle holds its position for 6 s first. Measured with the 0.072 s motor: 0.008 m/s^2
+    after that; 0.1 m/s^2 after 2 s, 0.065 m/s^2 straight after the take-off."""
     api = stack.api
     take_off(api, 1.0)
+
+    def hold():
+        target(api, IGNORE_VELOCITY | IGNORE_ACCELERATION | IGNORE_YAW_RATE, p=(0.0, 0.0, -1.0))
+
+    hold()
+    assert api.command(SET_MODE, 1, 6, 0).result == 0
+    api.fly_for(6.0, hold)
     mask = IGNORE_POSITION | IGNORE_VELOCITY | IGNORE_YAW | IGNORE_YAW_RATE
 
     def push():
         target(api, mask, a=(0.5, 0.0, 0.0))
 
-    push()
-    assert api.command(SET_MODE, 1, 6, 0).result == 0
     api.fly_for(0.5, push)  # tilt-up
     samples = record(api, 1.5, push, "LOCAL_POSITION_NED")
     first, last = samples[0], samples[-1]
     dt = (last.time_boot_ms - first.time_boot_ms) * 1e-3
     assert (last.vx - first.vx) / dt == pytest.approx(0.5, rel=0.05)
+    assert abs(last.vz - first.vz) / dt < 0.05  # 0.5 % of g
     assert max(abs(m.vz) for m in samples) < 0.05 and max(abs(m.vy) for m in samples) < 0.05
 
 

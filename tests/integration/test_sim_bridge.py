@@ -228,8 +228,13 @@ def test_open_loop_hover_holds_one_metre(start_sim):
     assert ap.states[-1].zacc == -1000  # mG (9.81 / 9.80665 g, rounded)
 
 
+#: The climbs below count on the rotors reaching full speed within a few milliseconds: a 5 ms motor
+#: (the default is the published Crazyflie's 0.072 s, through which full speed takes ~0.2 s).
+FAST_MOTORS = ("--set", "motor_time_constant_s=0.005")
+
+
 def test_rests_on_the_floor_then_full_throttle_climbs(start_sim):
-    sim = start_sim()
+    sim = start_sim(*FAST_MOTORS)
     ap = Autopilot(sim.port)
     ap.run_steps(100, (0.0,) * 4)
     assert all(o.z == 0.0 and o.vz == 0.0 for o in ap.odometry)
@@ -279,7 +284,7 @@ def test_garbage_broken_frames_unknown_ids_and_nan_are_survived(start_sim):
 
 
 def test_reconnect_keeps_the_plant_and_free_runs_again(start_sim):
-    sim = start_sim()
+    sim = start_sim(*FAST_MOTORS)
     ap = Autopilot(sim.port)
     ap.run_steps(150, (1.0,) * 4)
     z_up, t_up = ap.odometry[-1].z, ap.odometry[-1].time_usec

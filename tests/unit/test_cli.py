@@ -108,11 +108,10 @@ def test_fly_lqr_circle_plots(capsys, tmp_path):
 
 def test_set_motor_time_constant_changes_result(capsys):
     args = ("--controller", "pd", "--trajectory", "circle", "--duration", "1")
-    base = fly_json(capsys, *args)
-    slow = fly_json(capsys, *args, "--set", "motor_time_constant_s=0.072")
-    assert math.isfinite(base["rmse_m"]) and math.isfinite(slow["rmse_m"])
-    assert slow["rmse_m"] != base["rmse_m"]
-    assert slow["rmse_m"] > base["rmse_m"]  # slower motors track worse
+    base = fly_json(capsys, *args)  # the published 0.072 s motor
+    fast = fly_json(capsys, *args, "--set", "motor_time_constant_s=0.005")
+    assert math.isfinite(base["rmse_m"]) and math.isfinite(fast["rmse_m"])
+    assert fast["rmse_m"] < base["rmse_m"]  # faster motors track better
 
 
 def test_set_is_deterministic(capsys):

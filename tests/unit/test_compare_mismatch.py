@@ -22,7 +22,7 @@ def test_the_report_has_the_mismatch_section(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "## Model mismatch" in md and "4 scrambled Sobol points" in md and "no refinement" in md
     assert "### circle-quintic: RMSE" in md and "circle-gust:" not in md  # only the box's scenarios are searched
-    assert "| τ | `motor_time_constant_s` | 0.005 | 0.005 to 0.08 | log-uniformly |" in md
+    assert "| τ | `motor_time_constant_s` | 0.072 | 0.005 to 0.08 | log-uniformly |" in md
     assert "### Lost" in md
     data = json.loads((tmp_path / "report.json").read_text())["mismatch"]
     assert data["points"] == 4 and data["refine"] == 0 and data["scenarios"] == ["circle-quintic"]
@@ -41,11 +41,11 @@ def test_without_mismatch_points_there_is_no_section(tmp_path):
     assert "mismatch" not in json.loads((tmp_path / "report.json").read_text())
 
 
-def test_the_slow_motor_scenario_slows_the_plant_only():
+def test_the_fast_motor_scenario_speeds_up_the_plant_only():
     model = robustness.default_model()
-    tau = BY_NAME["circle-tau0.072"]
-    assert tau.motor_time_constant_s is None and tau.plant_set == {"motor_time_constant_s": 0.072}
-    assert tau.plant_airframe(model).motor_time_constant_s == 0.072 and model.motor_time_constant_s == 0.005
+    tau = BY_NAME["circle-tau0.005"]
+    assert tau.motor_time_constant_s is None and tau.plant_set == {"motor_time_constant_s": 0.005}
+    assert tau.plant_airframe(model).motor_time_constant_s == 0.005 and model.motor_time_constant_s == 0.072
     heavy = BY_NAME["circle-mass+20%"].plant_airframe(model)
     assert heavy.mass_kg == model.mass_kg * 1.2 and heavy.motor_time_constant_s == model.motor_time_constant_s
 
@@ -60,7 +60,7 @@ def test_the_command_line_defaults_are_compare_s(capsys):
 
 
 def test_a_flight_that_lost_the_vehicle_is_marked_and_never_the_best():
-    circle = BY_NAME["circle-tau0.072"]
+    circle = BY_NAME["circle-tau0.005"]
     outcomes = {(circle.name, "a"): Outcome("a", circle.name, "complete", rmse_m=20.2, max_err_m=69.8),
                 (circle.name, "b"): Outcome("b", circle.name, "complete", rmse_m=0.030, max_err_m=0.10),
                 (circle.name, "c"): Outcome("c", circle.name, "fly-away", rmse_m=45.0, max_err_m=100.0)}

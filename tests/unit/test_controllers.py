@@ -284,7 +284,8 @@ def test_rate_divider_resynchronises_after_a_jump_in_time():
 # --- MotorLagCompensator -----------------------------------------------------------------
 
 DT = 1.0 / PARAMS.rates.attitude_hz  # 0.002 s
-SLOW = load_setup(overrides=["motor_time_constant_s=0.072"]).airframe
+SLOW = load_setup(overrides=["motor_time_constant_s=0.072"]).airframe  # the default, said here: these tests need it
+FAST = load_setup(overrides=["motor_time_constant_s=0.005"]).airframe
 TAU_EFF = 0.015
 
 
@@ -329,7 +330,7 @@ def test_motor_lag_compensator_commands_stay_within_the_motor_range():
 
 @pytest.mark.parametrize("tau_eff", [0.005, 0.015, 0.0])
 def test_motor_lag_compensator_passes_through_when_motor_is_already_fast(tau_eff):
-    comp = MotorLagCompensator(AF, tau_eff, DT)  # default airframe: tau 0.005 s
+    comp = MotorLagCompensator(FAST, tau_eff, DT)  # a 5 ms motor: already as fast as asked
     assert comp.enabled is False
     desired = (1234.5, 0.0, 2500.0, 1788.0)
     assert comp.update(desired) == desired

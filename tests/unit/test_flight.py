@@ -216,8 +216,9 @@ def test_without_integral_the_heavier_vehicle_sags_by_the_predicted_amount():
 
 
 @pytest.mark.parametrize("roll_deg", [45.0, 90.0, 135.0, 180.0])
-def test_lqr_recovers_hover_from_large_roll_on_the_default_plant(roll_deg):
-    """On the default plant (0.005 s motors) LQR rights itself from any roll up to 180 deg."""
+def test_lqr_recovers_hover_from_large_roll_with_fast_motors(roll_deg):
+    """With 0.005 s motors LQR rights itself from any roll up to 180 deg (with the default, the
+    published 0.072 s, see the next test)."""
     result = fly("lqr", "hover", setup=setup_for(0.005),
                  initial_attitude_q=quat_from_euler(math.radians(roll_deg), 0.0, 0.0), duration_s=6.0)
     assert result.exit_status.name == "COMPLETE"

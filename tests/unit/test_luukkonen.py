@@ -21,6 +21,10 @@ from flightctl.core.rotation import quat_from_euler, rotate
 
 SETUP = load_setup()
 AF = SETUP.airframe
+#: The yaw-change flights isolate the frame of phi_d, theta_d: their plant and model have 5 ms motors, as
+#: when they were measured, because the published 0.072 s (the default) adds a height error of its own
+#: while the vehicle moves 0.36 m, yaw change or not (20 mm without one, 32-42 mm with).
+FAST_MOTORS = load_setup(overrides=["motor_time_constant_s=0.005"])
 GAINS = SETUP.params.luukkonen
 
 
@@ -55,10 +59,10 @@ def fly_yaw_change(yaw_deg: float):
     """Hover 0.36 m from (0, 0, 1), facing east, told to face ``yaw_deg``. Returns the largest
     distance from the target, the largest height error, the time after which the vehicle stays
     within 2 cm, and the final distance."""
-    plant = Quadrotor(AF, dt_s=0.001)
+    plant = Quadrotor(FAST_MOTORS.airframe, dt_s=0.001)
     start, target = (0.3, 0.2, 1.0), (0.0, 0.0, 1.0)
     plant.reset(start)
-    pipeline = build_pipeline("luukkonen-pd", AF, SETUP.params)
+    pipeline = build_pipeline("luukkonen-pd", FAST_MOTORS.airframe, FAST_MOTORS.params)
     reference = Reference(target, (0.0, 0.0, 0.0), yaw_rad=math.radians(yaw_deg))
     worst = worst_dz = 0.0
     settled_s = None

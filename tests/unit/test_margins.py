@@ -113,22 +113,28 @@ def test_shipped_gains_have_positive_margins_with_converged_estimates(shipped, c
     assert corner.phase_margin_deg == pytest.approx(w.phase_margin_deg, abs=1e-6)
 
 
-# Before the estimates converge (the model's 0.005 s motor: no lead; rho_hat = 1), the corner of
-# the slowest motor (0.08 s, which the loop does not lead) is linearly unstable on roll and pitch
-# for every controller, at the weakest and the strongest torque alike; yaw keeps a sliver of
-# margin there. In flight the lag estimate converges first (tests/unit/test_robustness_corners.py
-# flies that corner). Measured (flightctl.models.margins at 3 ms of delay): the worst PM.
+# Before the estimates converge (tau_hat the model's 0.072 s, the compensator leading it to 15 ms;
+# rho_hat = 1), the corner of the fastest motor (5 ms, which the lead then over-drives) with the
+# strongest torque is linearly unstable on yaw for every controller (rho 9.86: kappa x6) and on
+# roll and pitch for all but pd (rho 1.81); pd's roll and pitch keep 13.6 deg. The slowest motor,
+# the published Crazyflie's neighbourhood, is stable from the first tick (with the 0.005 s model
+# it was the unstable corner of every roll and pitch loop). In flight the lag estimate converges
+# first (tests/unit/test_robustness_corners.py flies that corner). Measured
+# (flightctl.models.margins at 3 ms of delay): the worst PM.
 UNCONVERGED_UNSTABLE = {
-    ("pd", "roll"): "PM -4.5 deg at tau_p 0.08 s",
-    ("pd", "pitch"): "PM -4.5 deg at tau_p 0.08 s",
-    ("luukkonen_pd", "roll"): "PM -9.8 deg at tau_p 0.08 s",
-    ("luukkonen_pd", "pitch"): "PM -9.8 deg at tau_p 0.08 s",
-    ("se3", "roll"): "PM -9.8 deg at tau_p 0.08 s",
-    ("se3", "pitch"): "PM -9.8 deg at tau_p 0.08 s",
-    ("lqr", "roll"): "PM -10.2 deg at tau_p 0.08 s",
-    ("lqr", "pitch"): "PM -10.2 deg at tau_p 0.08 s",
-    ("lqr_full", "roll"): "PM -17.8 deg at tau_p 0.08 s",
-    ("lqr_full", "pitch"): "PM -17.8 deg at tau_p 0.08 s",
+    ("pd", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
+    ("luukkonen_pd", "roll"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
+    ("luukkonen_pd", "pitch"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
+    ("luukkonen_pd", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
+    ("se3", "roll"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
+    ("se3", "pitch"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
+    ("se3", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
+    ("lqr", "roll"): "PM -4.5 deg at tau_p 0.005 s, rho 1.81",
+    ("lqr", "pitch"): "PM -4.5 deg at tau_p 0.005 s, rho 1.81",
+    ("lqr", "yaw"): "PM -24.5 deg at tau_p 0.005 s, rho 9.86",
+    ("lqr_full", "roll"): "PM -4.4 deg at tau_p 0.005 s, rho 1.81",
+    ("lqr_full", "pitch"): "PM -4.4 deg at tau_p 0.005 s, rho 1.81",
+    ("lqr_full", "yaw"): "PM -24.5 deg at tau_p 0.005 s, rho 9.86",
 }
 
 

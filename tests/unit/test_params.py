@@ -474,9 +474,9 @@ def test_apply_overrides_nested_and_top_level():
     # The input is not modified (a deep copy is returned).
     assert GAINS["pd"]["attitude_kp"] == [484.0, 484.0, 100.0]
     assert GAINS["tilt_max_deg"] == 35.0
-    frame_data = apply_overrides(AIRFRAME, ["motor_time_constant_s=0.072"], "crazyflie.yaml")
-    assert frame_data["motor_time_constant_s"] == 0.072
-    assert AIRFRAME["motor_time_constant_s"] == 0.005
+    frame_data = apply_overrides(AIRFRAME, ["motor_time_constant_s=0.005"], "crazyflie.yaml")
+    assert frame_data["motor_time_constant_s"] == 0.005
+    assert AIRFRAME["motor_time_constant_s"] == 0.072
 
 
 def test_apply_overrides_does_not_alias_nested_input():

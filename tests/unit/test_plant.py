@@ -17,7 +17,11 @@ from flightctl.core.rotation import quat_from_euler, quat_to_matrix
 
 # The rigid body's closed forms hold without aerodynamics: the shipped airframe with its rotor
 # drag off (the rotor drag is measured against its own equations in tests/unit/test_rotor_drag.py).
-AF = load_airframe(DEFAULT_AIRFRAME_PATH, ["rotor_drag_in_plane_kg_rad=0", "rotor_drag_inflow_kg_rad=0"])
+# Its motors are made fast (5 ms, the published Crazyflie's 0.072 s being the default), so that a
+# closed form for a step of the rotor command is off by a few milliseconds of spin-up only; the
+# motor lag is measured on its own below, at both time constants.
+AF = load_airframe(DEFAULT_AIRFRAME_PATH, ["rotor_drag_in_plane_kg_rad=0", "rotor_drag_inflow_kg_rad=0",
+                                           "motor_time_constant_s=0.005"])
 G = AF.gravity_m_s2
 M = AF.mass_kg
 KF = AF.thrust_coefficient_n_s2

@@ -37,7 +37,7 @@ def _bump(controller, case, plant):
 
 
 def _lag_cliff(controller, case, plant):
-    onset = ONSET_S if controller == "slow" else 0.03  # "fast" is lost already inside the box
+    onset = ONSET_S if controller == "slow" else 0.076  # "fast" is lost already inside the box, above the model's 0.072 s
     lost = "fly-away" if plant.motor_time_constant_s >= onset else None
     return rb.Judgement(0.01, lost, "complete" if lost is None else lost, 0.01, 0.01)
 
@@ -61,8 +61,8 @@ def test_the_unit_cube_hits_each_bound_exactly_and_never_changes_the_model():
                 if other.name not in {d.key for d in rb.BOX}:
                     assert getattr(plant, other.name) == getattr(MODEL, other.name)
     assert MODEL == before == rb.default_model()
-    home = rb.unit_point(MODEL, MODEL)  # the model's own point: τ at the box's lower end, κ ×1 at ln 2 / ln 12
-    assert home[0] == 0.0 and home[3] == pytest.approx(math.log(2) / math.log(12)) and home[1] == pytest.approx(0.5)
+    home = rb.unit_point(MODEL, MODEL)  # the model's own point: τ 0.072 s near the top, κ ×1 at ln 2 / ln 12
+    assert home[0] == pytest.approx(math.log(0.072 / 0.005) / math.log(0.08 / 0.005)) and home[3] == pytest.approx(math.log(2) / math.log(12)) and home[1] == pytest.approx(0.5)
     back = rb.plant_at(MODEL, home)
     for dim in rb.BOX:
         assert np.allclose(getattr(back, dim.key), getattr(MODEL, dim.key), rtol=1e-12), dim.key
@@ -79,8 +79,8 @@ def test_the_motor_lag_is_sampled_log_uniformly():
 
 
 def test_plant_with_sets_the_plant_only_and_refuses_unknown_fields():
-    plant = rb.plant_with(MODEL, {"motor_time_constant_s": 0.072})
-    assert plant.motor_time_constant_s == 0.072 and MODEL.motor_time_constant_s == 0.005
+    plant = rb.plant_with(MODEL, {"motor_time_constant_s": 0.005})
+    assert plant.motor_time_constant_s == 0.005 and MODEL.motor_time_constant_s == 0.072
     with pytest.raises(ValueError, match="'motor_tau' is not an airframe field"):
         rb.plant_with(MODEL, {"motor_tau": 0.072})
 
@@ -125,7 +125,7 @@ def test_the_lag_sweep_finds_a_planted_onset():
     assert slow.first_lost_s == 0.1 and slow.onset_s == pytest.approx(ONSET_S, abs=0.001)
     assert slow.last_kept_s < ONSET_S <= slow.onset_s
     # lost at the first lag of the sweep: the bisection goes down to the model's own lag
-    assert fast.first_lost_s == rb.BEYOND_LAGS_S[0] and fast.onset_s == pytest.approx(0.03, abs=0.001)
+    assert fast.first_lost_s == rb.BEYOND_LAGS_S[0] and fast.onset_s == pytest.approx(0.076, abs=0.001)
     assert fast.reason == "fly-away"
     assert [lag for lag, _ in slow.flights] == sorted(lag for lag, _ in slow.flights)
 
