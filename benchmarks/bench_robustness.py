@@ -1,13 +1,14 @@
 """The model-mismatch search over the whole box (issue 16), and the motor lag beyond it.
 
 Run: python benchmarks/bench_robustness.py [--controllers pd lqr ...] [--scenarios circle-constant ...]
-     [--points N] [--refine K] [--refine-flights F] [--jobs N] [--json FILE] [--no-lag-sweep]
+     [--points N] [--refine K] [--refine-flights F] [--no-corners] [--jobs N] [--json FILE] [--no-lag-sweep]
 
 Every controller is built from the default model and flown on plants anywhere in the box of
 ``flightctl/sim/robustness.py`` (motor time constant 0.005-0.08 s, mass ±20 %, inertia ±30 %, yaw torque per
 thrust ×0.5-×6, thrust coefficient ±15 %, arm ±10 %), the model left at its defaults: ``--points`` scrambled
-Sobol points of the box (the same plants for every controller), then Nelder-Mead from the ``--refine`` worst
-flights not lost, up to ``--refine-flights`` flights each. Printed (Markdown): per scenario, each controller's
+Sobol points of the box (the same plants for every controller) and its 64 vertices (``--no-corners`` leaves them
+out: the worst plant is often a vertex, which neither the sample nor a climb reaches), then Nelder-Mead from the
+``--refine`` worst flights not lost, up to ``--refine-flights`` flights each. Printed (Markdown): per scenario, each controller's
 nominal figure, the worst over the box and where, the worst flight not lost and where, the lost count and the
 issue's target; the lost flights; and the smallest plant motor lag at which each controller is lost, from a
 sweep of 0.08-0.15 s (bisected down to the model's own lag where it is lost at 0.08 s already).
@@ -72,6 +73,8 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=32, metavar="N", help="Sobol points, a power of two (32)")
     parser.add_argument("--refine", type=int, default=2, metavar="K", help="refinements from the K worst (2)")
     parser.add_argument("--refine-flights", type=int, default=24, metavar="F", help="flights per refinement (24)")
+    parser.add_argument("--no-corners", dest="corners", action="store_false",
+                        help="leave out the box's 64 vertices (flown by default besides the Sobol points)")
     parser.add_argument("--jobs", type=int, default=None, metavar="N", help="processes (default: CPU count)")
     parser.add_argument("--json", default=None, metavar="FILE", help="write every flight's judgement here")
     parser.add_argument("--no-lag-sweep", dest="lag_sweep", action="store_false", help="the box search only")
@@ -82,7 +85,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     results = rb.search_box(args.controllers, scenarios, points=args.points, refine=args.refine,
-                            refine_flights=args.refine_flights, seed=MISMATCH_SEED, model=model, jobs=args.jobs,
+                            refine_flights=args.refine_flights, corners=args.corners, seed=MISMATCH_SEED, model=model,
+                            jobs=args.jobs,
                             progress=True)
     search_s = time.perf_counter() - t0
     onsets, sweep_s = {}, 0.0
@@ -93,7 +97,8 @@ def main() -> None:
 
     flights = sum(r.evaluations + 1 for r in results.values())
     print(f"# Model mismatch over the box ({commit}, {time.strftime('%Y-%m-%d')})\n")
-    print(f"{args.points} Sobol points (seed {MISMATCH_SEED}), Nelder-Mead from the {args.refine} worst flights "
+    corners = f" and the box's {2 ** len(rb.BOX)} vertices" if args.corners else ""
+    print(f"{args.points} Sobol points (seed {MISMATCH_SEED}){corners}, Nelder-Mead from the {args.refine} worst flights "
           f"not lost, up to {args.refine_flights} flights each. Lost: the plant stopped the flight, the controller "
           f"raised, or the vehicle got more than {rb.LOST_ERROR_M:g} m from its reference (beyond its start offset "
           "for a hover). Relative dimensions are factors of the model's value; a lost case's plant is the lost one "
@@ -115,7 +120,8 @@ def main() -> None:
           f"({args.jobs or os.cpu_count()} processes, load average {os.getloadavg()[0]:.1f} at the end)")
     if args.json:
         data = {
-            "commit": commit, "date": time.strftime("%Y-%m-%d"), "points": args.points, "refine": args.refine,
+            "commit": commit, "date": time.strftime("%Y-%m-%d"), "points": args.points, "corners": args.corners,
+            "refine": args.refine,
             "refine_flights": args.refine_flights, "seed": MISMATCH_SEED, "box": rb.jsonable(list(rb.BOX)),
             "model": rb.jsonable(model), "search_s": search_s, "sweep_s": sweep_s,
             "results": [{**rb.jsonable(r), "where": rb.describe(r.worst.plant, model),

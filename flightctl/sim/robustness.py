@@ -31,6 +31,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import functools
+import itertools
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -279,7 +280,7 @@ Flight = Callable[[str, FlightCase, Airframe], Judgement]
 @dataclass(frozen=True)
 class Evaluation:
     """One flight of the search: where in the box (``u``, None for the model itself), the plant's values of
-    the box's fields in physical units, how it was found (``nominal``, ``sobol``, ``refine``), and its judgement."""
+    the box's fields in physical units, how it was found (``nominal``, ``sobol``, ``corner``, ``refine``), and its judgement."""
 
     u: tuple[float, ...] | None
     plant: dict
@@ -394,6 +395,7 @@ def search_box(
     refine: int = 3,
     refine_flights: int = 24,
     refine_step: float = 0.1,
+    corners: bool = False,
     seed: int = 16,
     model: Airframe | None = None,
     flight: Flight | None = None,
@@ -405,8 +407,11 @@ def search_box(
     """The worst plant of the box for each controller on each scenario, found by search.
 
     Every pair flies the model's own plant (the nominal figure) and the same ``points`` scrambled Sobol points
-    of the box (``seed`` fixed: the same plants for every controller and every run). Then, from each of the
-    ``refine`` worst points whose flights were not lost, Nelder-Mead (``scipy.optimize.minimize``, bounded to
+    of the box (``seed`` fixed: the same plants for every controller and every run), and with ``corners`` the
+    box's 2^d vertices as well: a flight's error grows with the mismatch, so its maximum over the box is often at a
+    vertex (the heaviest plant with the weakest, slowest rotors on the constant-rate circle), which neither the
+    sample nor a climb from an inner point reaches. Then, from each of the ``refine`` worst points whose flights
+    were not lost, Nelder-Mead (``scipy.optimize.minimize``, bounded to
     the cube, first simplex of side ``refine_step``) climbs the objective for at most ``refine_flights`` flights;
     a lost flight counts :data:`LOST_PENALTY_M`, so the climb walks into a region where the vehicle is lost when
     there is one nearby. Lost points are not refined from: their objective is already the largest there is.
@@ -422,12 +427,17 @@ def search_box(
     jobs = max(1, jobs or os.cpu_count() or 1)
     if refine < 0 or (refine > 0 and refine_flights < len(box) + 1):
         raise ValueError(f"refine must be >= 0 and refine_flights at least {len(box) + 1} (one simplex)")
-    sample = sobol_points(points, len(box), seed)
+    sample = [tuple(map(float, u)) for u in sobol_points(points, len(box), seed)]
+    stages = ["sobol"] * len(sample)
+    if corners:
+        vertices = list(itertools.product((0.0, 1.0), repeat=len(box)))
+        sample += vertices
+        stages += ["corner"] * len(vertices)
     tasks = []
     for c in controllers:
         for s in scenarios:
             tasks.append(((c, s.name, -1), flight, c, s, model, box, None))
-            tasks += [((c, s.name, i), flight, c, s, model, box, tuple(map(float, u))) for i, u in enumerate(sample)]
+            tasks += [((c, s.name, i), flight, c, s, model, box, u) for i, u in enumerate(sample)]
     flown = {key: (j, values) for key, j, values in _run(_point_job, tasks, jobs, progress, "mismatch sample")}
     evals: dict[tuple[str, str], list[Evaluation]] = {}
     nominal: dict[tuple[str, str], Evaluation] = {}
@@ -435,8 +445,8 @@ def search_box(
         for s in scenarios:
             j, values = flown[(c, s.name, -1)]
             nominal[(c, s.name)] = Evaluation(None, values, "nominal", j)
-            evals[(c, s.name)] = [Evaluation(tuple(map(float, sample[i])), flown[(c, s.name, i)][1], "sobol",
-                                             flown[(c, s.name, i)][0]) for i in range(points)]
+            evals[(c, s.name)] = [Evaluation(sample[i], flown[(c, s.name, i)][1], stages[i], flown[(c, s.name, i)][0])
+                                  for i in range(len(sample))]
     refine_tasks, cost = [], {}
     for c in controllers:
         for s in scenarios:

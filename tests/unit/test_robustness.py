@@ -105,6 +105,28 @@ def test_the_search_finds_a_planted_worst_case():
     assert found.nominal.u is None and found.nominal.judgement.value_m < worst.judgement.value_m
 
 
+def _vertex_worst(controller, case, plant):
+    """Grows with every dimension's distance from the middle, as a flight's error grows with the mismatch:
+    largest at the vertex (1, 0, 1, 0, 1, 0), which the sample and a short climb from inside miss."""
+    u = np.asarray(rb.unit_point(MODEL, plant))
+    v = 0.01 * float(np.prod(1.0 + 2.0 * (u - 0.5) * np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])))
+    return rb.Judgement(v, None, "complete", v, v)
+
+
+def test_the_corners_find_a_worst_case_at_a_vertex():
+    target = (1.0, 0.0, 1.0, 0.0, 1.0, 0.0)
+    peak = 0.01 * 2.0**6
+    found = rb.search_box(["toy"], [CIRCLE], points=16, refine=1, refine_flights=24, flight=_vertex_worst,
+                          model=MODEL, jobs=1)[("toy", "circle-constant")]
+    assert found.worst.judgement.value_m < 0.75 * peak  # without the vertices the search falls short (measured 56 %)
+    with_corners = rb.search_box(["toy"], [CIRCLE], points=16, refine=1, refine_flights=24, corners=True,
+                                 flight=_vertex_worst, model=MODEL, jobs=1)[("toy", "circle-constant")]
+    worst = with_corners.worst
+    assert worst.stage == "corner" and worst.u == target and worst.judgement.value_m == pytest.approx(peak)
+    corners = [e for e in with_corners.flights if e.stage == "corner"]
+    assert len(corners) == 2 ** len(rb.BOX) and len({e.u for e in corners}) == 2 ** len(rb.BOX)
+
+
 def test_the_search_does_not_depend_on_the_number_of_processes():
     one = rb.search_box(["toy"], [CIRCLE, QUINTIC], points=8, refine=1, refine_flights=10, flight=_bump,
                         model=MODEL, jobs=1)

@@ -1,6 +1,6 @@
 """Every controller, built from the default parameters, flown on plants the model does not
 know: corners of the robustness box (docs/controllers.md, "Flying a plant the model does not
-know"), the motor lag among them at 0.005 s and 0.08 s against the model's 0.005 s.
+know"), the motor lag among them at 0.005 s and 0.08 s against the model's 0.072 s.
 
 The corners: the motor alone at both ends of the box; a light, strong, fast-spinning-yaw
 plant (mass -20 %, inertia -30 %, yaw coefficient x6, thrust coefficient +15 %, arm +10 %)
@@ -10,8 +10,8 @@ and never above the issue's targets where the measurement meets them: 40 mm on t
 constant circle. The quintic circle's 5 mm target is met by se3, mpc, luukkonen-pd and
 feedback-linearization at these corners; lqr, tvlqr and pd measured 7.3, 8.2 and 5.3 mm
 at the light and strong corner, so its bound here is 10 mm. The heavy, weak-thrust corner
-(thrust-to-weight 1.38 instead of 1.96) is in the benchmark, not here: several controllers
-miss the targets there (docs/results.md).
+(thrust-to-weight 1.38 instead of 1.96, with the slowest motor and the weakest torque) is in the
+benchmark, not here: most controllers miss the targets there (docs/results.md, "Model mismatch").
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def test_the_quintic_circle_on_a_plant_the_model_does_not_know(controller, corne
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_the_motor_lag_is_measured_whatever_the_file_says(controller):
-    """The model says 0.005 s; the estimate each flight ends with is the plant's."""
+    """The model says 0.072 s; the estimate each flight ends with is the plant's."""
     for corner in ("slow-motor", "fast-motor"):
         estimate = flight(controller, corner, "constant").metrics()["motor_time_constant_est_s"]
         assert estimate == pytest.approx(CORNERS[corner][0], rel=0.05), corner
