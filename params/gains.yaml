@@ -46,8 +46,12 @@ luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); the seeds gi
   position_kp: [30.0, 30.0, 20.0]   # 1/s^2
   position_kd: [11.0, 11.0, 9.0]    # 1/s
   position_kdd: [1.0, 1.0, 1.0]     # acceleration feed-forward weight (seed's K_DD)
-  attitude_kp: [900.0, 900.0, 100.0]  # 1/s^2, Euler-angle PD
-  attitude_kd: [60.0, 60.0, 20.0]     # 1/s
+  # Euler-angle PD, 1/s^2 and 1/s: the attitude loop of pd (natural frequency 22 rad/s, damping 0.91). 900 / 60
+  # (30 rad/s, damping 1) flew the nominal circle at 15.5 mm against 18.7, but lost its height at the constant
+  # circle's velocity steps on the heavy plant with weak, slow rotors: 358 mm RMSE at that vertex of the box, 25 mm
+  # with these; margins with converged estimates 16.8 dB, 36.6 deg, 17.3 ms against 12.8 dB, 27.8 deg, 9.7 ms.
+  attitude_kp: [484.0, 484.0, 100.0]
+  attitude_kd: [40.0, 40.0, 20.0]
 
 se3:                   # geometric tracking on SE(3) (Lee, Leok, McClamroch, CDC 2010); not in the seeds
   kx: [40.0, 40.0, 20.0]            # 1/s^2, times the mass
