@@ -56,8 +56,11 @@ luukkonen_pd:          # seed 000 PD (Luukkonen 2011 sec. 4 and 5); the seeds gi
 se3:                   # geometric tracking on SE(3) (Lee, Leok, McClamroch, CDC 2010); not in the seeds
   kx: [40.0, 40.0, 20.0]            # 1/s^2, times the mass
   kv: [12.0, 12.0, 9.0]             # 1/s, times the mass
-  kR: [900.0, 900.0, 100.0]         # 1/s^2, times the inertia; stable with 0.005-0.072 s motors
-  kOmega: [60.0, 60.0, 20.0]        # 1/s, times the inertia
+  # kR, kOmega: pd's attitude loop (22 rad/s, damping 0.91). 900 / 60 flew the nominal circle at 13.7 mm against
+  # 14.6, but at the box's vertex of the heavy plant with weak, slow rotors the velocity steps saturated the rotors
+  # and cost 114.8 mm RMSE (21.9 with these); margins as luukkonen_pd's.
+  kR: [484.0, 484.0, 100.0]         # 1/s^2, times the inertia
+  kOmega: [40.0, 40.0, 20.0]        # 1/s, times the inertia
 
 feedback_linearization: # seed 002's dynamic feedback linearization (flightctl.controllers.feedback_linearization)
   # Error polynomial (s^2 + 2 z_o w_o s + w_o^2)(s^2 + 2 z_i w_i s + w_i^2) for each of x, y, z: pole

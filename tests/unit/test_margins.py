@@ -116,7 +116,7 @@ def test_shipped_gains_have_positive_margins_with_converged_estimates(shipped, c
 # Before the estimates converge (tau_hat the model's 0.072 s, the compensator leading it to 15 ms;
 # rho_hat = 1), the corner of the fastest motor (5 ms, which the lead then over-drives) with the
 # strongest torque is linearly unstable on yaw for every controller (rho 9.86: kappa x6) and on
-# roll and pitch for se3 and lqr (rho 1.81); pd's and luukkonen_pd's roll and pitch (one law) keep 13.6 deg. The slowest motor,
+# roll and pitch for lqr (rho 1.81); pd's, luukkonen_pd's and se3's roll and pitch (one law) keep 13.6 deg. The slowest motor,
 # the published Crazyflie's neighbourhood, is stable from the first tick (with the 0.005 s model
 # it was the unstable corner of every roll and pitch loop). In flight the lag estimate converges
 # first (tests/unit/test_robustness_corners.py flies that corner). Measured
@@ -124,8 +124,6 @@ def test_shipped_gains_have_positive_margins_with_converged_estimates(shipped, c
 UNCONVERGED_UNSTABLE = {
     ("pd", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
     ("luukkonen_pd", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
-    ("se3", "roll"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
-    ("se3", "pitch"): "PM -7.8 deg at tau_p 0.005 s, rho 1.81",
     ("se3", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",
     ("lqr", "roll"): "PM -4.5 deg at tau_p 0.005 s, rho 1.81",
     ("lqr", "pitch"): "PM -4.5 deg at tau_p 0.005 s, rho 1.81",
@@ -151,7 +149,7 @@ def test_margins_before_the_estimates_converge(shipped, request, controller, axi
 @pytest.mark.parametrize("kp, kd, e, tau_hat, tau_p", [
     (484.0, 40.0, 1.0, 0.08, 0.08),      # pd roll, converged, slowest motor
     (484.0, 40.0, 1.807, 0.072, 0.005),  # pd roll, unconverged, its worst corner
-    (900.0, 60.0, 1.807, 0.072, 0.005),  # se3 roll there: unstable
+    (900.0, 60.0, 1.807, 0.072, 0.005),  # a stiffer roll law there: unstable
     (100.0, 20.0, 0.327, 0.072, 0.08),   # a yaw loop, unconverged, weakest torque
 ])
 def test_the_one_and_a_half_tick_delay_matches_the_sampled_loop(kp, kd, e, tau_hat, tau_p):
