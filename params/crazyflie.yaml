@@ -16,7 +16,7 @@ max_rotor_speed_rad_s: 2500.0     # as rotorpy 3.0.0 rotor_speed_max: the top of
 # First-order motor lag. Published identification of the Crazyflie 2.x (brushed) motors: 0.072 s (Eschmann, Albani and Loianno 2024, arXiv 2404.07837, T_m of
 # their sysid.ipynb on a Crazyflie 2.1), as rotorpy 3.0.0 crazyflie_params.py tau_m 0.072 (its hummingbird_params.py has 0.005, as its Crazyflie did before v2.1.2).
 # Public models range 0.005 s to 0.15 s (learning-to-fly crazy_flie.h); Förster 2015 and Landry 2015 not read. The robustness box flies 0.005-0.08 s with the model at this default.
-motor_time_constant_s: 0.072      # the identified value above (the default was 0.005 s, rotorpy's Hummingbird's, until issue 16). The controllers do not rely on it: the pipeline measures the lag in flight (params/gains.yaml actuator_estimation)
+motor_time_constant_s: 0.072      # the identified value above (the default was 0.005 s, the Hummingbird value, until issue 16). The controllers do not rely on it: the pipeline measures the lag in flight (params/gains.yaml actuator_estimation)
 layout: x                         # Crazyflie X: M1 front-right CCW, M2 back-right CW, M3 back-left CCW, M4 front-left CW
 gravity_m_s2: 9.81                # seed 001 table 1, as rotorpy 3.0.0 (multirotor.py g); gym-pybullet-drones BaseAviary.py G 9.8
 drag_coefficient_n_s_m: 0.0       # linear drag off by default (the seeds model none); e.g. 0.005 for drag studies

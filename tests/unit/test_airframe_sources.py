@@ -84,3 +84,5 @@ def test_motor_lag_line_gives_rotorpy_crazyflie_and_hummingbird_values_apart():
     assert float(crazyflie.group(1)) == float(identified.group(1))
     assert float(hummingbird.group(1)) != float(crazyflie.group(1))
     assert "rotorpy's" not in comment
+    value, _ = entry("motor_time_constant_s")
+    assert float(value) == float(identified.group(1))  # the default is the published identification
