@@ -280,7 +280,8 @@ Flight = Callable[[str, FlightCase, Airframe], Judgement]
 @dataclass(frozen=True)
 class Evaluation:
     """One flight of the search: where in the box (``u``, None for the model itself), the plant's values of
-    the box's fields in physical units, how it was found (``nominal``, ``sobol``, ``corner``, ``refine``), and its judgement."""
+    the box's fields in physical units, how it was found (``nominal``, ``sobol``, ``corner``, ``refine``), and its
+    judgement."""
 
     u: tuple[float, ...] | None
     plant: dict

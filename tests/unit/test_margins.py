@@ -116,10 +116,10 @@ def test_shipped_gains_have_positive_margins_with_converged_estimates(shipped, c
 # Before the estimates converge (tau_hat the model's 0.072 s, the compensator leading it to 15 ms;
 # rho_hat = 1), the corner of the fastest motor (5 ms, which the lead then over-drives) with the
 # strongest torque is linearly unstable on yaw for every controller (rho 9.86: kappa x6) and on
-# roll and pitch for lqr (rho 1.81); pd's, luukkonen_pd's and se3's roll and pitch (one law) keep 13.6 deg. The slowest motor,
-# the published Crazyflie's neighbourhood, is stable from the first tick (with the 0.005 s model
-# it was the unstable corner of every roll and pitch loop). In flight the lag estimate converges
-# first (tests/unit/test_robustness_corners.py flies that corner). Measured
+# roll and pitch for lqr (rho 1.81); pd's, luukkonen_pd's and se3's roll and pitch (one law) keep
+# 13.6 deg. The slowest motor, the published Crazyflie's neighbourhood, is stable from the first
+# tick (with the 0.005 s model it was the unstable corner of every roll and pitch loop). In flight
+# the lag estimate converges first (tests/unit/test_robustness_corners.py flies that corner). Measured
 # (flightctl.models.margins at 3 ms of delay): the worst PM.
 UNCONVERGED_UNSTABLE = {
     ("pd", "yaw"): "PM -37.8 deg at tau_p 0.005 s, rho 9.86",

@@ -37,7 +37,7 @@ def _bump(controller, case, plant):
 
 
 def _lag_cliff(controller, case, plant):
-    onset = ONSET_S if controller == "slow" else 0.076  # "fast" is lost already inside the box, above the model's 0.072 s
+    onset = ONSET_S if controller == "slow" else 0.076  # "fast": lost inside the box, above the model's 0.072 s
     lost = "fly-away" if plant.motor_time_constant_s >= onset else None
     return rb.Judgement(0.01, lost, "complete" if lost is None else lost, 0.01, 0.01)
 
@@ -62,7 +62,8 @@ def test_the_unit_cube_hits_each_bound_exactly_and_never_changes_the_model():
                     assert getattr(plant, other.name) == getattr(MODEL, other.name)
     assert MODEL == before == rb.default_model()
     home = rb.unit_point(MODEL, MODEL)  # the model's own point: τ 0.072 s near the top, κ ×1 at ln 2 / ln 12
-    assert home[0] == pytest.approx(math.log(0.072 / 0.005) / math.log(0.08 / 0.005)) and home[3] == pytest.approx(math.log(2) / math.log(12)) and home[1] == pytest.approx(0.5)
+    assert home[0] == pytest.approx(math.log(0.072 / 0.005) / math.log(0.08 / 0.005))
+    assert home[3] == pytest.approx(math.log(2) / math.log(12)) and home[1] == pytest.approx(0.5)
     back = rb.plant_at(MODEL, home)
     for dim in rb.BOX:
         assert np.allclose(getattr(back, dim.key), getattr(MODEL, dim.key), rtol=1e-12), dim.key
