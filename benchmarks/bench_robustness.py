@@ -9,8 +9,8 @@ thrust ×0.5-×6, thrust coefficient ±15 %, arm ±10 %), the model left at its 
 Sobol points of the box (the same plants for every controller) and its 64 vertices (``--no-corners`` leaves them
 out: the worst plant is often a vertex, which neither the sample nor a climb reaches), then Nelder-Mead from the
 ``--refine`` worst flights not lost, up to ``--refine-flights`` flights each. Printed (Markdown): per scenario,
-each controller's nominal figure, the worst over the box and where, the worst flight not lost and where, the lost count and the
-issue's target; the lost flights; and the smallest plant motor lag at which each controller is lost, from a
+each controller's nominal figure, the worst over the box and where, the worst flight not lost and where, the lost
+count and the issue's target; the lost flights; and the smallest plant motor lag at which each controller is lost, from a
 sweep of 0.08-0.15 s (bisected down to the model's own lag where it is lost at 0.08 s already).
 
 Every flight is a deterministic in-process simulation, so the tables are the same on any machine and for any
@@ -99,8 +99,8 @@ def main() -> None:
     print(f"# Model mismatch over the box ({commit}, {time.strftime('%Y-%m-%d')})\n")
     corners = f" and the box's {2 ** len(rb.BOX)} vertices" if args.corners else ""
     print(f"{args.points} Sobol points (seed {MISMATCH_SEED}){corners}, Nelder-Mead from the {args.refine} worst "
-          f"flights not lost, up to {args.refine_flights} flights each. Lost: the plant stopped the flight, the controller "
-          f"raised, or the vehicle got more than {rb.LOST_ERROR_M:g} m from its reference (beyond its start offset "
+          f"flights not lost, up to {args.refine_flights} flights each. Lost: the plant stopped the flight, the "
+          f"controller raised, or the vehicle got more than {rb.LOST_ERROR_M:g} m from its reference (beyond its start offset "
           "for a hover). Relative dimensions are factors of the model's value; a lost case's plant is the lost one "
           "nearest the model.\n")
     print("\n".join(rb.box_table(model)) + "\n")
