@@ -198,18 +198,20 @@ def start_processes(
     if not lockstep:
         sim_cmd.append("--no-lockstep")
     output: dict[str, list[str]] = {"sim_bridge": [], "flightctl": []}
-    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    daemon = None
+    daemon_cmd = [sys.executable, "-m", "flightctl.cli", "serve", "--controller", controller,
+                  "--sim", f"127.0.0.1:{ports.sim}",
+                  "--api-port", str(ports.api_local), "--api-remote", f"127.0.0.1:{ports.api_remote}",
+                  "--gcs-port", str(ports.gcs_local), "--gcs-remote", f"127.0.0.1:{ports.gcs_remote}", *serve_args]
+    sim = daemon = None
     try:  # whatever ends the start-up early (a child's failure, Ctrl-C), nothing is left running
+        # Each child is spawned with Ctrl-C and SIGTERM held until it is bound to its name: a signal
+        # arriving inside Popen, after the fork, left that child running unseen by the cleanup below.
+        with _signals_held():
+            sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         # (generous: a first start after an install compiles its kernels first, 5-7 s here, twice that when slow)
         _wait_line(sim, output["sim_bridge"], "listening", 60.0, echo)
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "flightctl.cli", "serve", "--controller", controller,
-             "--sim", f"127.0.0.1:{ports.sim}",
-             "--api-port", str(ports.api_local), "--api-remote", f"127.0.0.1:{ports.api_remote}",
-             "--gcs-port", str(ports.gcs_local), "--gcs-remote", f"127.0.0.1:{ports.gcs_remote}", *serve_args],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        )
+        with _signals_held():
+            daemon = subprocess.Popen(daemon_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         _wait_line(daemon, output["flightctl"], "simulator connected", 60.0, echo)
     except BaseException:
         _terminate(daemon, sim)
